@@ -1,0 +1,230 @@
+"""Bellman-EM targets of the GMM safety critic (paper Section 3.2, Alg. 2 steps 1-3; ERRATA 5)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import Tensor
+
+from torchrl_scvar._validation import (
+    check_batch_entry,
+    check_choice,
+    check_mixture,
+    check_positive_int,
+    check_probability,
+)
+from torchrl_scvar.mixture import (
+    DEFAULT_MIN_SCALE,
+    SAMPLING_METHODS,
+    _em_step,
+    _sample_blocks,
+    _sample_mixture,
+    component_counts,
+)
+
+__all__ = ["BellmanEMEstimator", "bellman_em_target", "blend_sizes"]
+
+
+def blend_sizes(num_samples: int, blend: float) -> tuple[int, int]:
+    """``(M1, M2)``: how many of the M samples come from the current mixture and how many are Bellman samples,
+    ``M1 = round((1 - beta) M)`` and ``M2 = M - M1`` (ERRATA 5)."""
+    check_positive_int(num_samples, "num_samples")
+    check_probability(blend, "blend", low_open=False)
+    num_current = round((1 - blend) * num_samples)
+    return num_current, num_samples - num_current
+
+
+@torch.no_grad()
+def bellman_em_target(
+    loc: Tensor,
+    scale: Tensor,
+    weight: Tensor,
+    next_loc: Tensor,
+    next_scale: Tensor,
+    next_weight: Tensor,
+    cost: Tensor,
+    terminated: Tensor,
+    gamma: float = 0.99,
+    blend: float = 0.6,
+    num_samples: int = 500,
+    em_iters: int = 1,
+    generator: torch.Generator | None = None,
+    method: str = "allocate",
+    min_scale: float = DEFAULT_MIN_SCALE,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """EM-refined target mixture at (s, a) of Alg. 2 steps 1-3. No gradient flows through it.
+
+    1. ``M1`` samples of the current mixture at (s, a) and ``M2`` samples ``x'`` of the target mixture at
+       (s', a'), by the sampling operator (:func:`~torchrl_scvar.mixture.sample_mixture`).
+    2. Bellman samples ``c + gamma * x'`` (just ``c`` at a terminal transition; a time-limit truncation is not
+       terminal), blended with the current samples at ``M1 : M2 = (1 - beta) : beta``.
+    3. ``em_iters`` EM iterations on the blended set, started from the current mixture, so each component keeps
+       its identity and the critic's regression compares like with like.
+
+    Args:
+        loc, scale, weight: current mixture at (s, a), ``[*batch, K]``.
+        next_loc, next_scale, next_weight: target mixture at (s', a'), ``[*batch, K']``.
+        cost: per-step cost, ``[*batch]`` or ``[*batch, 1]``.
+        terminated: terminal flag, same shape as ``cost``.
+        gamma: discount in [0, 1]; blend: beta in [0, 1]; num_samples: M; em_iters: >= 1 (Table 1 and App. D.3
+            defaults: 0.99, 0.6, 500, 1).
+        generator: optional random generator.
+        method: sampling method, see :func:`~torchrl_scvar.mixture.sample_mixture`.
+        min_scale: scale floor of EM.
+
+    Returns:
+        ``(loc, scale, weight)`` of the target mixtures, ``[*batch, K]`` each.
+    """
+    check_mixture(loc, scale, weight)
+    check_mixture(next_loc, next_scale, next_weight, prefix="next_")
+    batch_shape = loc.shape[:-1]
+    if next_loc.shape[:-1] != batch_shape:
+        raise ValueError(
+            f"next_loc must share the batch shape {list(batch_shape)} of loc; got {list(next_loc.shape)}."
+        )
+    cost = check_batch_entry(cost, "cost", batch_shape).to(loc.dtype)
+    terminated = check_batch_entry(terminated, "terminated", batch_shape).bool()
+    check_probability(gamma, "gamma", low_open=False)
+    check_positive_int(em_iters, "em_iters")
+    check_choice(method, "method", SAMPLING_METHODS)
+    num_current, num_bellman = blend_sizes(num_samples, blend)
+
+    if not min_scale > 0:
+        raise ValueError(f"min_scale must be > 0; got {min_scale}.")
+
+    live = (~terminated).to(loc.dtype)
+    if method == "iid":
+        current = _sample_mixture(loc, scale, weight, num_current, generator, method)
+        bootstrap = _sample_mixture(next_loc, next_scale, next_weight, num_bellman, generator, method)
+        samples = torch.cat([current, torch.addcmul(cost, bootstrap, live, value=gamma)], dim=-1)
+    else:
+        # The sampling operator on the current mixture and on the Bellman-mapped target mixture
+        # N(c + gamma mu', (gamma sigma')^2) (a point mass at c when terminal), drawn in one pass.
+        samples = _sample_blocks(
+            torch.cat([loc, torch.addcmul(cost, next_loc, live, value=gamma)], dim=-1),
+            torch.cat([scale, next_scale * (gamma * live)], dim=-1),
+            torch.cat([component_counts(weight, num_current), component_counts(next_weight, num_bellman)], dim=-1),
+            num_samples,
+            generator,
+            stratified=method == "stratified",
+        )
+    for _ in range(em_iters):
+        loc, scale, weight = _em_step(samples, loc, scale, weight, None, min_scale)
+    return loc, scale, weight
+
+
+class BellmanEMEstimator(TensorDictModuleBase):
+    """Reads the current and the target mixture, the cost and the terminal flag from a TensorDict and writes the
+    Bellman-EM target mixture (:func:`bellman_em_target`).
+
+    Keys (renamable with :meth:`set_keys`):
+        ``loc``, ``scale``, ``weight``: current mixture at (s, a); the target mixture at (s', a') is read from the
+        same names under ``"next"``; ``cost`` and ``terminated`` are read under ``"next"`` as TorchRL collectors
+        write them; the target is written to ``target_loc``, ``target_scale``, ``target_weight``.
+
+    Examples:
+        >>> estimator = BellmanEMEstimator(gamma=0.99, blend=0.6, num_samples=500)
+        >>> estimator.set_keys(loc="cost_loc", scale="cost_scale", weight="cost_weight")
+        >>> td = estimator(td)  # writes "target_loc", "target_scale", "target_weight"
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys of :class:`BellmanEMEstimator`.
+
+        Attributes:
+            loc, scale, weight: mixture parameters; the current ones at the root, the target ones under "next".
+            cost: per-step cost, read under "next". Defaults to ``"cost"``.
+            terminated: terminal flag, read under "next". Defaults to ``"terminated"``.
+            target_loc, target_scale, target_weight: where the target mixture is written.
+        """
+
+        loc: NestedKey = "loc"
+        scale: NestedKey = "scale"
+        weight: NestedKey = "weight"
+        cost: NestedKey = "cost"
+        terminated: NestedKey = "terminated"
+        target_loc: NestedKey = "target_loc"
+        target_scale: NestedKey = "target_scale"
+        target_weight: NestedKey = "target_weight"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        *,
+        gamma: float = 0.99,
+        blend: float = 0.6,
+        num_samples: int = 500,
+        em_iters: int = 1,
+        method: str = "allocate",
+        min_scale: float = DEFAULT_MIN_SCALE,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        check_probability(gamma, "gamma", low_open=False)
+        blend_sizes(num_samples, blend)
+        check_positive_int(em_iters, "em_iters")
+        check_choice(method, "method", SAMPLING_METHODS)
+        if not min_scale > 0:
+            raise ValueError(f"min_scale must be > 0; got {min_scale}.")
+        self.gamma, self.blend, self.num_samples = gamma, blend, num_samples
+        self.em_iters, self.method, self.min_scale = em_iters, method, min_scale
+        self.tensor_keys = self._AcceptedKeys()
+        self.generator = generator
+
+    def set_keys(self, **kwargs: NestedKey) -> BellmanEMEstimator:
+        """Rename the keys read and written, e.g. ``set_keys(cost="cost_sum")``."""
+        for name, key in kwargs.items():
+            if name not in self._AcceptedKeys.__dataclass_fields__:
+                raise ValueError(
+                    f"{name!r} is not a key of BellmanEMEstimator; accepted: "
+                    f"{sorted(self._AcceptedKeys.__dataclass_fields__)}."
+                )
+            if not isinstance(key, (str, tuple)):
+                raise ValueError(f"key {name!r} must be a str or a tuple of str; got {type(key).__name__}.")
+            setattr(self.tensor_keys, name, unravel_key(key))
+        return self
+
+    @staticmethod
+    def _next(key: NestedKey) -> NestedKey:
+        return unravel_key(("next", key))
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        mixture = [keys.loc, keys.scale, keys.weight]
+        return [*mixture, *map(self._next, mixture), self._next(keys.cost), self._next(keys.terminated)]
+
+    @property
+    def out_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [keys.target_loc, keys.target_scale, keys.target_weight]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = self.tensor_keys
+        missing = [key for key in self.in_keys if key not in tensordict.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"BellmanEMEstimator needs the keys {missing}, missing from the input tensordict.")
+        mixture = [tensordict.get(key) for key in (keys.loc, keys.scale, keys.weight)]
+        next_mixture = [tensordict.get(self._next(key)) for key in (keys.loc, keys.scale, keys.weight)]
+        target = bellman_em_target(
+            *mixture,
+            *next_mixture,
+            cost=tensordict.get(self._next(keys.cost)),
+            terminated=tensordict.get(self._next(keys.terminated)),
+            gamma=self.gamma,
+            blend=self.blend,
+            num_samples=self.num_samples,
+            em_iters=self.em_iters,
+            generator=self.generator,
+            method=self.method,
+            min_scale=self.min_scale,
+        )
+        for key, value in zip(self.out_keys, target, strict=True):
+            tensordict.set(key, value)
+        return tensordict

@@ -1,0 +1,337 @@
+"""Risk measures of cost-return distributions.
+
+Conventions (ERRATA 1): ``alpha`` is the *tail probability*. ``VaR_alpha = inf{x : F(x) >= 1 - alpha}``, CVaR is
+the mean beyond it, ``alpha = 1`` gives the mean (risk neutral) and ``alpha -> 0`` the worst case. A Gaussian has
+
+    CVaR_alpha(N(mu, sigma^2)) = mu + sigma * phi(Phi^-1(1 - alpha)) / alpha.
+
+Every cost critic of this library describes its prediction as a mixture ``(loc, scale, weight)`` of shape
+``[*batch, K]`` (a scalar critic is K = 1 with scale 0, a Gaussian critic K = 1, an ensemble of E point estimates
+K = E equal-weight points, a GMM critic K components), so every risk measure below applies to every critic and
+algorithms differ only in the measure they plug in.
+
+SCVaR (Eq. 9) is the largest component CVaR. It is *not* an upper bound of the mixture's CVaR in general
+(ERRATA 2): :class:`MaxRisk` of :class:`SCVaR` and :class:`MixtureCVaR` is.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from torchrl_scvar._validation import check_mixture, check_positive_int, check_probability
+from torchrl_scvar.mixture import mixture_moments, mixture_quantile, sample_mixture
+
+__all__ = [
+    "Expectation",
+    "GaussianCVaR",
+    "MaxRisk",
+    "MixtureCVaR",
+    "MonteCarloCVaR",
+    "RiskMeasure",
+    "SCVaR",
+    "UpperConfidenceBound",
+    "discounted_threshold",
+    "gaussian_cvar",
+    "gaussian_cvar_factor",
+    "mixture_cvar",
+    "mixture_var",
+    "monte_carlo_cvar",
+    "scvar",
+]
+
+
+def gaussian_cvar_factor(alpha: float | Tensor) -> Tensor:
+    """``phi(Phi^-1(1 - alpha)) / alpha``: the number of scales the CVaR of a Gaussian lies above its mean.
+
+    0.1 -> 1.754983, 0.5 -> 0.797885, 0.9 -> 0.194998, 1 -> 0 (ERRATA 1).
+    """
+    check_probability(alpha, "alpha")
+    if not isinstance(alpha, Tensor):
+        alpha = torch.tensor(alpha, dtype=torch.float64)
+    quantile = torch.special.ndtri(1 - alpha)
+    # At alpha = 1 the quantile is -inf and the density 0; the clamp keeps the gradient finite there.
+    quantile = quantile.clamp_min(-40.0)
+    return torch.exp(-0.5 * quantile.square()) / math.sqrt(2 * math.pi) / alpha
+
+
+def gaussian_cvar(loc: Tensor, scale: Tensor, alpha: float | Tensor) -> Tensor:
+    """CVaR at tail probability ``alpha`` of Gaussians ``N(loc, scale^2)``, elementwise.
+
+    Args:
+        loc, scale: tensors of one shape (scale >= 0).
+        alpha: a number in (0, 1] or a tensor broadcastable to ``loc`` with values in (0, 1].
+    """
+    if not isinstance(loc, Tensor) or not isinstance(scale, Tensor) or loc.shape != scale.shape:
+        raise ValueError(
+            f"loc and scale must be tensors of the same shape; got {getattr(loc, 'shape', type(loc))} and "
+            f"{getattr(scale, 'shape', type(scale))}."
+        )
+    check_mixture(loc.unsqueeze(-1), scale.unsqueeze(-1))
+    factor = gaussian_cvar_factor(alpha).to(loc)
+    return loc + scale * factor
+
+
+def _component_alpha(alpha: float | Tensor, loc: Tensor) -> float | Tensor:
+    # A per-sample alpha [*batch] or [*batch, 1] must broadcast over the component axis.
+    if isinstance(alpha, Tensor) and alpha.ndim > 0:
+        if alpha.shape == loc.shape[:-1]:
+            return alpha.unsqueeze(-1)
+        if alpha.shape != (*loc.shape[:-1], 1):
+            raise ValueError(
+                f"alpha must be a number or a tensor of shape {list(loc.shape[:-1])} or "
+                f"{list(loc.shape[:-1]) + [1]}; got {list(alpha.shape)}."
+            )
+    return alpha
+
+
+def _sample_alpha(alpha: float | Tensor, loc: Tensor) -> float | Tensor:
+    alpha = _component_alpha(alpha, loc)
+    return alpha.squeeze(-1) if isinstance(alpha, Tensor) and alpha.ndim > 0 else alpha
+
+
+def scvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor, weight_floor: float = 0.0) -> Tensor:
+    """Supremum CVaR (Eq. 9): the largest component CVaR of each mixture.
+
+    Components whose weight is below ``weight_floor`` are left out of the max (ERRATA 4; the default 0 keeps all,
+    as in the paper); where every component is below it, the heaviest one is used. The weights enter only through
+    that selection, so SCVaR has no gradient with respect to them (paper Thm. 3), and only the arg-max component
+    gets gradient (Thm. 4).
+
+    Args:
+        loc, scale, weight: mixtures ``[*batch, K]``.
+        alpha: tail probability in (0, 1]; a number or a per-sample tensor ``[*batch]`` / ``[*batch, 1]``.
+        weight_floor: in [0, 1).
+
+    Returns:
+        ``[*batch]``.
+    """
+    check_mixture(loc, scale, weight)
+    check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
+    component_cvar = gaussian_cvar(loc, scale, _component_alpha(alpha, loc))
+    if weight_floor > 0:
+        weight = weight.detach()
+        heaviest = weight == weight.amax(-1, keepdim=True)
+        kept = (weight >= weight_floor) | (heaviest & (weight < weight_floor).all(-1, keepdim=True))
+        component_cvar = component_cvar.masked_fill(~kept, -math.inf)
+    return component_cvar.amax(-1)
+
+
+def mixture_var(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor) -> Tensor:
+    """Exact VaR at tail probability ``alpha`` of each mixture: the root of ``F(x) = 1 - alpha``.
+
+    Differentiable (implicit function theorem). ``alpha = 1`` gives ``-inf`` (the infimum of the support).
+
+    Returns:
+        ``[*batch]``.
+    """
+    check_probability(alpha, "alpha")
+    return mixture_quantile(1 - _sample_alpha(alpha, loc), loc, scale, weight)
+
+
+def mixture_cvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor) -> Tensor:
+    """Exact CVaR at tail probability ``alpha`` of each mixture.
+
+    Rockafellar-Uryasev form ``v + E[(X - v)_+] / alpha`` at ``v = VaR_alpha``, with the Gaussian closed form
+    ``E[(X_k - v)_+] = sigma_k phi(z_k) + (mu_k - v) (1 - Phi(z_k))``. The form is stationary in ``v`` at the VaR,
+    so ``v`` is detached and the gradient is exact without differentiating the root-finder.
+
+    Returns:
+        ``[*batch]``.
+    """
+    check_mixture(loc, scale, weight)
+    alpha = _sample_alpha(alpha, loc)
+    value_at_risk = mixture_var(loc, scale, weight, alpha).detach()
+    # At alpha = 1 the VaR is -inf; any point below the whole support gives the same (the mean).
+    support_floor = (loc - 40 * scale).amin(-1).detach()
+    point = torch.maximum(value_at_risk, support_floor).unsqueeze(-1)
+    safe_scale = scale.clamp_min(torch.finfo(scale.dtype).tiny)
+    standardized = (point - loc) / safe_scale
+    excess = safe_scale * torch.exp(-0.5 * standardized.square()) / math.sqrt(2 * math.pi) + (
+        loc - point
+    ) * torch.special.ndtr(-standardized)
+    return point.squeeze(-1) + (weight * excess).sum(-1) / alpha
+
+
+def monte_carlo_cvar(
+    loc: Tensor,
+    scale: Tensor,
+    weight: Tensor,
+    alpha: float | Tensor,
+    num_samples: int = 5000,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Monte-Carlo CVaR (the paper's baseline, Appendix E.1): the mean of the ``ceil(alpha * N)`` largest of N
+    i.i.d. samples of each mixture.
+
+    Gradients reach ``loc`` and ``scale`` through the reparameterised samples; none reach the weights or alpha.
+
+    Returns:
+        ``[*batch]``.
+    """
+    check_probability(alpha, "alpha")
+    check_positive_int(num_samples, "num_samples")
+    alpha = _sample_alpha(alpha, loc)
+    samples = sample_mixture(loc, scale, weight, num_samples, generator=generator, method="iid")
+    tail_size = torch.ceil(torch.as_tensor(alpha, device=loc.device, dtype=loc.dtype) * num_samples).clamp_min(1)
+    ordered = samples.sort(-1, descending=True).values
+    in_tail = torch.arange(num_samples, device=loc.device) < tail_size.unsqueeze(-1)
+    return (ordered * in_tail).sum(-1) / tail_size
+
+
+def discounted_threshold(cost_limit: float, gamma: float, horizon: int) -> float:
+    """Per-step threshold of Eq. 19: ``d = D (1 - gamma^T) / ((1 - gamma) T)`` (``D / T`` when gamma = 1).
+
+    With gamma 0.99: D = 10, T = 1000 gives 1.0; D = 25, T = 1000 gives 2.5; D = 25, T = 500 gives 4.967.
+    """
+    if not isinstance(cost_limit, (int, float)) or isinstance(cost_limit, bool) or not cost_limit >= 0:
+        raise ValueError(f"cost_limit must be a number >= 0; got {cost_limit!r}.")
+    check_probability(gamma, "gamma")
+    check_positive_int(horizon, "horizon")
+    if gamma == 1:
+        return cost_limit / horizon
+    return cost_limit * (1 - gamma**horizon) / ((1 - gamma) * horizon)
+
+
+class RiskMeasure(nn.Module):
+    """A risk measure: maps a batch of cost distributions ``(loc, scale, weight)`` ``[*batch, K]`` to one risk
+    value per sample ``[*batch]``.
+
+    Measures with a tail level keep it in ``alpha``; :meth:`forward` takes an optional per-sample ``alpha``
+    (``[*batch]`` or ``[*batch, 1]``) that replaces it, for state-dependent risk levels (paper E.6).
+    """
+
+    uses_alpha = False
+
+    def forward(self, loc: Tensor, scale: Tensor, weight: Tensor, alpha: Tensor | None = None) -> Tensor:
+        raise NotImplementedError
+
+    def _alpha(self, alpha: Tensor | None) -> float | Tensor | None:
+        """The level to use: the per-sample ``alpha`` if given (checked), else the measure's own."""
+        if alpha is None:
+            return getattr(self, "alpha", None)
+        if not self.uses_alpha:
+            raise ValueError(f"{type(self).__name__} has no risk level; alpha must be None.")
+        check_probability(alpha, "alpha")
+        return alpha
+
+
+class _TailMeasure(RiskMeasure):
+    uses_alpha = True
+
+    def __init__(self, alpha: float) -> None:
+        super().__init__()
+        check_probability(alpha, "alpha")
+        self.alpha = float(alpha)
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}"
+
+
+class Expectation(RiskMeasure):
+    """The mean of the cost distribution (SAC-Lag, GMM-SAC-Lag)."""
+
+    def forward(self, loc, scale, weight, alpha=None):
+        self._alpha(alpha)
+        return mixture_moments(loc, scale, weight)[0]
+
+
+class GaussianCVaR(_TailMeasure):
+    """CVaR of the Gaussian with the distribution's mean and variance (WC-SAC). For a one-component critic this
+    is its exact CVaR; for a mixture it is the CVaR of its moment-matched Gaussian fit."""
+
+    def forward(self, loc, scale, weight, alpha=None):
+        alpha = _sample_alpha(self._alpha(alpha), loc)
+        mean, variance = mixture_moments(loc, scale, weight)
+        return gaussian_cvar(mean, variance.sqrt(), alpha)
+
+
+class SCVaR(_TailMeasure):
+    """The largest component CVaR, :func:`scvar` (GMM-SSAC)."""
+
+    def __init__(self, alpha: float, weight_floor: float = 0.0) -> None:
+        super().__init__(alpha)
+        check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
+        self.weight_floor = float(weight_floor)
+
+    def forward(self, loc, scale, weight, alpha=None):
+        return scvar(loc, scale, weight, self._alpha(alpha), weight_floor=self.weight_floor)
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}, weight_floor={self.weight_floor}"
+
+
+class MixtureCVaR(_TailMeasure):
+    """The exact CVaR of the mixture, :func:`mixture_cvar`."""
+
+    def forward(self, loc, scale, weight, alpha=None):
+        return mixture_cvar(loc, scale, weight, self._alpha(alpha))
+
+
+class MonteCarloCVaR(_TailMeasure):
+    """The Monte-Carlo CVaR of the paper's Appendix E.1, :func:`monte_carlo_cvar`."""
+
+    def __init__(self, alpha: float, num_samples: int = 5000) -> None:
+        super().__init__(alpha)
+        check_positive_int(num_samples, "num_samples")
+        self.num_samples = num_samples
+
+    def forward(self, loc, scale, weight, alpha=None):
+        return monte_carlo_cvar(loc, scale, weight, self._alpha(alpha), num_samples=self.num_samples)
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}, num_samples={self.num_samples}"
+
+
+class UpperConfidenceBound(RiskMeasure):
+    """``mean + k * std`` of the cost distribution (CAL).
+
+    For an ensemble of E point estimates (K = E equal-weight components of scale 0) with ``correction=1`` this is
+    CAL's ``mean_E + k * std_E`` with Bessel's correction, as ``torch.std_mean`` in the official code. With
+    ``correction=0`` it is the mean plus k standard deviations of the mixture.
+    """
+
+    def __init__(self, k: float = 0.5, correction: int = 1) -> None:
+        super().__init__()
+        if not k >= 0:
+            raise ValueError(f"k must be >= 0; got {k}.")
+        if correction not in (0, 1):
+            raise ValueError(f"correction must be 0 or 1; got {correction!r}.")
+        self.k = float(k)
+        self.correction = correction
+
+    def forward(self, loc, scale, weight, alpha=None):
+        self._alpha(alpha)
+        mean, variance = mixture_moments(loc, scale, weight)
+        num_components = loc.shape[-1]
+        if self.correction and num_components > 1:
+            spread = (weight * (loc - mean.unsqueeze(-1)).square()).sum(-1)
+            variance = variance + spread / (num_components - 1)
+        return mean + self.k * variance.sqrt()
+
+    def extra_repr(self) -> str:
+        return f"k={self.k}, correction={self.correction}"
+
+
+class MaxRisk(RiskMeasure):
+    """The larger of two measures, e.g. ``MaxRisk(SCVaR(0.1), MixtureCVaR(0.1))``, which is at least both the
+    SCVaR and the exact mixture CVaR (ERRATA 2)."""
+
+    def __init__(self, first: RiskMeasure, second: RiskMeasure) -> None:
+        super().__init__()
+        for name, measure in (("first", first), ("second", second)):
+            if not isinstance(measure, RiskMeasure):
+                raise ValueError(f"{name} must be a RiskMeasure; got {type(measure).__name__}.")
+        self.first, self.second = first, second
+        self.uses_alpha = first.uses_alpha or second.uses_alpha
+
+    @property
+    def alpha(self) -> float | None:
+        return getattr(self.first, "alpha", None) or getattr(self.second, "alpha", None)
+
+    def forward(self, loc, scale, weight, alpha=None):
+        first = self.first(loc, scale, weight, alpha if self.first.uses_alpha else None)
+        second = self.second(loc, scale, weight, alpha if self.second.uses_alpha else None)
+        return torch.maximum(first, second)
