@@ -32,3 +32,62 @@ def describe_machine(device: torch.device) -> str:
     if device.type == "cuda":
         return f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}"
     return f"CPU with {torch.get_num_threads()} threads, torch {torch.__version__}"
+
+
+def make_sac_update(
+    algorithm: str,
+    device: torch.device,
+    batch_size: int = 256,
+    observation_dim: int = 11,
+    action_dim: int = 3,
+    hidden=(256, 256),
+    **loss_kwargs,
+):
+    """One full update of a preset (loss, backward, Adam step, soft target update) on a fixed random batch, as a
+    closure. Hopper-sized by default (11-dim observations, 3-dim actions)."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+    from torchrl.objectives import SoftUpdate
+
+    from torchrl_scvar.modules import make_qvalue, make_sac_actor
+    from torchrl_scvar.objectives import ALGORITHMS, make_safe_sac_loss
+
+    spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
+    actor = make_sac_actor(observation_dim, spec, hidden, risk_level_head=ALGORITHMS[algorithm].adaptive_risk_level)
+    loss = make_safe_sac_loss(
+        algorithm,
+        actor,
+        make_qvalue(observation_dim, action_dim, hidden),
+        observation_dim=observation_dim,
+        action_dim=action_dim,
+        threshold=2.5,
+        hidden=hidden,
+        **loss_kwargs,
+    ).to(device)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+    updater = SoftUpdate(loss, tau=0.005)
+    generator = torch.Generator().manual_seed(0)
+    batch = TensorDict(
+        {
+            "observation": torch.randn(batch_size, observation_dim, generator=generator),
+            "action": torch.rand(batch_size, action_dim, generator=generator) * 2 - 1,
+            "next": {
+                "observation": torch.randn(batch_size, observation_dim, generator=generator),
+                "reward": torch.randn(batch_size, 1, generator=generator),
+                "cost": (torch.rand(batch_size, 1, generator=generator) < 0.3).float(),
+                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
+            },
+        },
+        [batch_size],
+        device=device,
+    )
+
+    def update() -> None:
+        out = loss(batch.clone(False))
+        optimizer.zero_grad(set_to_none=True)
+        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+        optimizer.step()
+        updater.step()
+
+    return update

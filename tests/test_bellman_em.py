@@ -32,8 +32,13 @@ def test_blend_ratio_and_bellman_map_show_in_a_one_component_fit():
     # Current samples at 0, Bellman samples at c + gamma * 10 = 2 + 0.5 * 10 = 7: one EM step of a single
     # component returns the blend's mean (200 * 0 + 300 * 7) / 500 and its spread.
     loc, scale, weight = bellman_em_target(
-        *point_mass(0.0), *point_mass(10.0), cost=torch.tensor([2.0], dtype=f64), terminated=torch.tensor([False]),
-        gamma=0.5, blend=0.6, num_samples=500,
+        *point_mass(0.0),
+        *point_mass(10.0),
+        cost=torch.tensor([2.0], dtype=f64),
+        terminated=torch.tensor([False]),
+        gamma=0.5,
+        blend=0.6,
+        num_samples=500,
     )
     assert loc.item() == pytest.approx(4.2, abs=1e-5)
     assert scale.item() == pytest.approx((0.4 * 0.6) ** 0.5 * 7, abs=1e-4)
@@ -52,8 +57,14 @@ def test_terminal_transitions_do_not_bootstrap_and_truncations_do():
 def test_bellman_target_of_a_gaussian_is_the_mapped_gaussian():
     next_mixture = (torch.tensor([[5.0]], dtype=f64), torch.tensor([[2.0]], dtype=f64), torch.ones(1, 1, dtype=f64))
     loc, scale, _ = bellman_em_target(
-        *point_mass(0.0), *next_mixture, cost=torch.tensor([1.0], dtype=f64), terminated=torch.tensor([False]),
-        gamma=0.5, blend=1.0, num_samples=20000, method="stratified",
+        *point_mass(0.0),
+        *next_mixture,
+        cost=torch.tensor([1.0], dtype=f64),
+        terminated=torch.tensor([False]),
+        gamma=0.5,
+        blend=1.0,
+        num_samples=20000,
+        method="stratified",
     )
     assert loc.item() == pytest.approx(3.5, abs=1e-3)
     assert scale.item() == pytest.approx(1.0, abs=1e-3)
@@ -61,7 +72,9 @@ def test_bellman_target_of_a_gaussian_is_the_mapped_gaussian():
 
 def test_no_gradient_flows_through_the_target():
     loc, scale, weight = (t.requires_grad_() for t in (torch.zeros(4, 3), torch.ones(4, 3), torch.full((4, 3), 1 / 3)))
-    target = bellman_em_target(loc, scale, weight, loc, scale, weight, torch.rand(4, 1), torch.zeros(4, 1, dtype=torch.bool))
+    target = bellman_em_target(
+        loc, scale, weight, loc, scale, weight, torch.rand(4, 1), torch.zeros(4, 1, dtype=torch.bool)
+    )
     assert not any(t.requires_grad for t in target)
 
 
@@ -88,7 +101,9 @@ def test_target_keeps_dtype_shape_and_is_seeded():
 )
 def test_bad_arguments_are_rejected(change, match):
     mixture = (torch.zeros(2, 4), torch.ones(2, 4), torch.full((2, 4), 0.25))
-    kwargs = dict(cost=torch.zeros(2), terminated=torch.zeros(2, dtype=torch.bool), gamma=0.99, blend=0.6, num_samples=50)
+    kwargs = dict(
+        cost=torch.zeros(2), terminated=torch.zeros(2, dtype=torch.bool), gamma=0.99, blend=0.6, num_samples=50
+    )
     kwargs.update(change)
     with pytest.raises(ValueError, match=match):
         bellman_em_target(*mixture, *mixture, **kwargs)
@@ -113,8 +128,18 @@ def iterate_tabular_critic(step, start, iterations, batch=500, num_samples=200, 
     cost, next_state, terminated = step(state, torch.arange(batch).repeat(num_states) / batch)
     for _ in range(iterations):
         target = bellman_em_target(
-            loc[state], scale[state], weight[state], loc[next_state], scale[next_state], weight[next_state],
-            cost, terminated, gamma=gamma, blend=blend, num_samples=num_samples, generator=generator,
+            loc[state],
+            scale[state],
+            weight[state],
+            loc[next_state],
+            scale[next_state],
+            weight[next_state],
+            cost,
+            terminated,
+            gamma=gamma,
+            blend=blend,
+            num_samples=num_samples,
+            generator=generator,
         )
         statistics = mixture_statistics(*target).view(num_states, batch, 4, 3).mean(1)
         loc, scale, weight = mixture_from_statistics(statistics)
@@ -177,21 +202,34 @@ def test_estimator_module_reads_and_writes_renamed_keys_like_the_function():
     next_mixture = (torch.randn(batch, 4), torch.rand(batch, 4) + 0.2, torch.softmax(torch.randn(batch, 4), -1))
     data = TensorDict(
         {
-            "cost_loc": mixture[0], "cost_scale": mixture[1], "cost_weight": mixture[2],
+            "cost_loc": mixture[0],
+            "cost_scale": mixture[1],
+            "cost_weight": mixture[2],
             "next": {
-                "cost_loc": next_mixture[0], "cost_scale": next_mixture[1], "cost_weight": next_mixture[2],
-                "penalty": torch.rand(batch, 1), "terminated": torch.rand(batch, 1) < 0.3,
+                "cost_loc": next_mixture[0],
+                "cost_scale": next_mixture[1],
+                "cost_weight": next_mixture[2],
+                "penalty": torch.rand(batch, 1),
+                "terminated": torch.rand(batch, 1) < 0.3,
             },
         },
         batch_size=[batch],
     )
     estimator = BellmanEMEstimator(gamma=0.9, blend=0.5, num_samples=64, generator=torch.Generator().manual_seed(0))
-    estimator.set_keys(loc="cost_loc", scale="cost_scale", weight="cost_weight", cost="penalty", target_loc=("target", "loc"))
+    estimator.set_keys(
+        loc="cost_loc", scale="cost_scale", weight="cost_weight", cost="penalty", target_loc=("target", "loc")
+    )
     assert ("next", "penalty") in estimator.in_keys and ("target", "loc") in estimator.out_keys
     estimator(data)
     expected = bellman_em_target(
-        *mixture, *next_mixture, data["next", "penalty"], data["next", "terminated"], gamma=0.9, blend=0.5,
-        num_samples=64, generator=torch.Generator().manual_seed(0),
+        *mixture,
+        *next_mixture,
+        data["next", "penalty"],
+        data["next", "terminated"],
+        gamma=0.9,
+        blend=0.5,
+        num_samples=64,
+        generator=torch.Generator().manual_seed(0),
     )
     for key, value in zip([("target", "loc"), "target_scale", "target_weight"], expected, strict=True):
         torch.testing.assert_close(data[key], value)

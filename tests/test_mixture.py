@@ -54,7 +54,9 @@ def test_component_counts_properties(raw, total):
 
 def separated_mixture():
     # Tiny scales and far-apart means: each sample's component is read off its value.
-    return as_tensors([[0.0, 100.0, 200.0], [0.0, 100.0, 200.0]], [[1e-3] * 3] * 2, [[0.2, 0.5, 0.3], [0.61, 0.0, 0.39]])
+    return as_tensors(
+        [[0.0, 100.0, 200.0], [0.0, 100.0, 200.0]], [[1e-3] * 3] * 2, [[0.2, 0.5, 0.3], [0.61, 0.0, 0.39]]
+    )
 
 
 @pytest.mark.parametrize("method", ["allocate", "stratified"])
@@ -111,7 +113,10 @@ def test_samples_are_reparameterised():
     samples = sample_mixture(loc, scale, weight, 8)
     samples.sum().backward()
     assert loc.grad.tolist() == [[2.0, 6.0]]
-    torch.testing.assert_close(scale.grad, torch.stack([((samples[0, :2] - 0) / 1).sum(), ((samples[0, 2:] - 3) / 2).sum()]).unsqueeze(0).detach())
+    torch.testing.assert_close(
+        scale.grad,
+        torch.stack([((samples[0, :2] - 0) / 1).sum(), ((samples[0, 2:] - 3) / 2).sum()]).unsqueeze(0).detach(),
+    )
 
 
 def test_sampling_is_batched_over_all_leading_dims_and_seeded():
@@ -137,8 +142,14 @@ def test_sampling_rejects_bad_arguments():
 
 def sklearn_one_iteration(samples, loc, scale, weight, sample_weight=None):
     model = GaussianMixture(
-        len(loc), covariance_type="spherical", weights_init=weight, means_init=np.asarray(loc)[:, None],
-        precisions_init=1 / np.asarray(scale) ** 2, max_iter=1, tol=0.0, reg_covar=0.0,
+        len(loc),
+        covariance_type="spherical",
+        weights_init=weight,
+        means_init=np.asarray(loc)[:, None],
+        precisions_init=1 / np.asarray(scale) ** 2,
+        max_iter=1,
+        tol=0.0,
+        reg_covar=0.0,
     )
     with pytest.warns(ConvergenceWarning):
         model.fit(np.asarray(samples)[:, None])
@@ -147,8 +158,10 @@ def sklearn_one_iteration(samples, loc, scale, weight, sample_weight=None):
 
 def test_em_step_matches_scikit_learn_one_iteration():
     generator = np.random.default_rng(0)
-    for trial in range(5):
-        samples = np.concatenate([generator.normal(0, 0.5, 300), generator.normal(4, 1.0, 150), generator.normal(9, 2, 50)])
+    for _ in range(5):
+        samples = np.concatenate(
+            [generator.normal(0, 0.5, 300), generator.normal(4, 1.0, 150), generator.normal(9, 2, 50)]
+        )
         loc = generator.normal(4, 3, 3)
         scale = generator.uniform(0.5, 3, 3)
         weight = generator.dirichlet(np.ones(3))
@@ -161,7 +174,10 @@ def test_em_step_matches_scikit_learn_one_iteration():
 def test_em_step_in_float32_is_close_to_float64():
     # A tight far cluster beside a wide one: the case where one-pass variance formulas lose float32 precision.
     samples = torch.cat([torch.randn(256, 300) * 0.01 + 40, torch.randn(256, 200) * 3], dim=-1)
-    loc, scale = torch.tensor([[0.0, 39.0, 5.0, -3.0]]).expand(256, 4), torch.tensor([[1.0, 1.0, 2.0, 0.5]]).expand(256, 4)
+    loc, scale = (
+        torch.tensor([[0.0, 39.0, 5.0, -3.0]]).expand(256, 4),
+        torch.tensor([[1.0, 1.0, 2.0, 0.5]]).expand(256, 4),
+    )
     weight = torch.full((256, 4), 0.25)
     single = em_step(samples, loc, scale, weight)
     double = em_step(samples.double(), loc.double(), scale.double(), weight.double())
@@ -191,7 +207,9 @@ def test_em_component_without_responsibility_keeps_its_parameters():
 
 def test_em_scales_never_fall_below_min_scale():
     samples = torch.full((2, 50), 3.0)
-    loc, scale, weight = em_step(samples, torch.tensor([[3.0, 10.0]] * 2), torch.ones(2, 2), torch.full((2, 2), 0.5), min_scale=0.05)
+    loc, scale, weight = em_step(
+        samples, torch.tensor([[3.0, 10.0]] * 2), torch.ones(2, 2), torch.full((2, 2), 0.5), min_scale=0.05
+    )
     assert (scale >= 0.05).all()
     assert scale[:, 0].tolist() == pytest.approx([0.05, 0.05])
 
@@ -214,7 +232,9 @@ def test_em_rejects_bad_input():
     with pytest.raises(ValueError, match="samples must have shape"):
         em_step(torch.zeros(2, 10, dtype=f64), loc, scale, weight)
     with pytest.raises(ValueError, match="sample_weight must be >= 0"):
-        em_step(torch.zeros(1, 3, dtype=f64), loc, scale, weight, sample_weight=torch.tensor([[1.0, -1.0, 1.0]], dtype=f64))
+        em_step(
+            torch.zeros(1, 3, dtype=f64), loc, scale, weight, sample_weight=torch.tensor([[1.0, -1.0, 1.0]], dtype=f64)
+        )
     with pytest.raises(ValueError, match="min_scale"):
         em_step(torch.zeros(1, 3, dtype=f64), loc, scale, weight, min_scale=0.0)
 
@@ -237,7 +257,9 @@ def test_moments_and_statistics_round_trip():
     samples = sample_mixture(loc, scale, weight, 400000, method="iid")
     assert mean.item() == pytest.approx(samples.mean().item(), abs=0.02)
     assert variance.item() == pytest.approx(samples.var().item(), rel=0.01)
-    for value, reference in zip(mixture_from_statistics(mixture_statistics(loc, scale, weight)), (loc, scale, weight), strict=True):
+    for value, reference in zip(
+        mixture_from_statistics(mixture_statistics(loc, scale, weight)), (loc, scale, weight), strict=True
+    ):
         torch.testing.assert_close(value, reference)
 
 
@@ -260,7 +282,9 @@ def test_mixture_quantile_inverts_the_cdf_and_has_the_implicit_gradient():
     loc, scale, weight = (t.clone().requires_grad_() for t in as_tensors([[0.0, 5.0]], [[1.0, 0.5]], [[0.6, 0.4]]))
     levels = torch.tensor([0.01, 0.3, 0.6, 0.99], dtype=f64)
     points = mixture_quantile(levels, loc.expand(4, 2), scale.expand(4, 2), weight.expand(4, 2))
-    torch.testing.assert_close(mixture_cdf(points.detach()[:, None], loc.expand(4, 2), scale.expand(4, 2), weight.expand(4, 2))[:, 0], levels)
+    torch.testing.assert_close(
+        mixture_cdf(points.detach()[:, None], loc.expand(4, 2), scale.expand(4, 2), weight.expand(4, 2))[:, 0], levels
+    )
     assert torch.autograd.gradcheck(lambda m, s, w: mixture_quantile(0.3, m, s, w), (loc, scale, weight))
     assert mixture_quantile(0.0, loc, scale, weight).item() == -math.inf
     assert mixture_quantile(1.0, loc, scale, weight).item() == math.inf
@@ -275,7 +299,9 @@ def reference_w1_to_samples(loc, scale, weight, samples):
     total = 0.0
     for i in range(n + 1):
         level = i / n
-        value, _ = integrate.quad(lambda x, level=level: abs(cdf(x) - level), edges[i], edges[i + 1], limit=200, epsabs=1e-12)
+        value, _ = integrate.quad(
+            lambda x, level=level: abs(cdf(x) - level), edges[i], edges[i + 1], limit=200, epsabs=1e-12
+        )
         total += value
     return total
 
@@ -302,6 +328,11 @@ def test_wasserstein_between_mixtures_closed_forms():
     loc, scale, weight = as_tensors([[0.0], [0.0]], [[1.0], [1.0]], [[1.0], [1.0]])
     other = as_tensors([[1.5], [0.0]], [[1.0], [3.0]], [[1.0], [1.0]])
     # A shift moves every quantile by 1.5; same-mean Gaussians differ by |d sigma| E|Z| = 2 sqrt(2 / pi).
-    torch.testing.assert_close(wasserstein1_between(loc, scale, weight, *other), torch.tensor([1.5, 2 * math.sqrt(2 / math.pi)], dtype=f64), rtol=1e-5, atol=0)
+    torch.testing.assert_close(
+        wasserstein1_between(loc, scale, weight, *other),
+        torch.tensor([1.5, 2 * math.sqrt(2 / math.pi)], dtype=f64),
+        rtol=1e-5,
+        atol=0,
+    )
     first = as_tensors([[0.0, 4.0]], [[1.0, 0.3]], [[0.5, 0.5]])
     assert wasserstein1_between(*first, *first).item() == 0.0

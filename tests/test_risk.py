@@ -55,8 +55,15 @@ def reference_cvar(loc, scale, weight, alpha):
         z = max((value_at_risk - mu) / sigma, -40.0)
         if z >= 40:
             continue
-        part, _ = integrate.quad(lambda u, mu=mu, sigma=sigma: (mu + sigma * u) * stats.norm.pdf(u), z, 40.0,
-                                 points=[0.0] if z < 0 else None, epsabs=1e-13, epsrel=1e-12, limit=200)
+        part, _ = integrate.quad(
+            lambda u, mu=mu, sigma=sigma: (mu + sigma * u) * stats.norm.pdf(u),
+            z,
+            40.0,
+            points=[0.0] if z < 0 else None,
+            epsabs=1e-13,
+            epsrel=1e-12,
+            limit=200,
+        )
         tail += w * part
     return tail / alpha
 
@@ -73,7 +80,9 @@ def test_gaussian_cvar_factor_matches_errata_table(alpha, factor):
 def test_gaussian_cvar_matches_numerical_tail_mean(alpha):
     loc, scale = torch.tensor([-3.0, 0.5, 12.0], dtype=f64), torch.tensor([0.2, 1.0, 7.5], dtype=f64)
     expected = [reference_cvar([m], [s], [1.0], alpha) for m, s in zip(loc.tolist(), scale.tolist(), strict=True)]
-    torch.testing.assert_close(gaussian_cvar(loc, scale, alpha), torch.tensor(expected, dtype=f64), rtol=1e-9, atol=1e-9)
+    torch.testing.assert_close(
+        gaussian_cvar(loc, scale, alpha), torch.tensor(expected, dtype=f64), rtol=1e-9, atol=1e-9
+    )
 
 
 def test_gaussian_cvar_takes_a_per_sample_alpha_with_gradient():
@@ -90,13 +99,17 @@ def test_gaussian_cvar_takes_a_per_sample_alpha_with_gradient():
 
 def test_scvar_errata_counterexample_is_below_the_mixture_cvar():
     loc, scale, weight = mixture([-10.0, 6.0], [9.0, 0.2], [0.9, 0.1])
-    torch.testing.assert_close(gaussian_cvar(loc, scale, 0.1), torch.tensor([5.7948, 6.3510], dtype=f64), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        gaussian_cvar(loc, scale, 0.1), torch.tensor([5.7948, 6.3510], dtype=f64), atol=1e-4, rtol=0
+    )
     assert scvar(loc, scale, weight, 0.1).item() == pytest.approx(6.3510, abs=1e-4)
     assert mixture_cvar(loc, scale, weight, 0.1).item() == pytest.approx(7.2961, abs=1e-4)
 
 
 def test_scvar_gives_no_gradient_to_weights_and_only_the_argmax_gets_gradient():
-    loc, scale, weight = (t.clone().requires_grad_() for t in mixture([0.0, 3.0, 1.0], [1.0, 0.5, 2.0], [0.2, 0.3, 0.5]))
+    loc, scale, weight = (
+        t.clone().requires_grad_() for t in mixture([0.0, 3.0, 1.0], [1.0, 0.5, 2.0], [0.2, 0.3, 0.5])
+    )
     scvar(loc, scale, weight, 0.1).backward()
     assert weight.grad is None or torch.all(weight.grad == 0)
     factor = gaussian_cvar_factor(0.1).item()
@@ -116,9 +129,7 @@ def test_scvar_weight_floor_leaves_light_components_out_and_falls_back_to_the_he
 # --- exact mixture VaR / CVaR -------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "alpha, mixture_value, stock_value", [(0.05, 46.795, 51.254), (0.95, 9.831, 12.171)]
-)
+@pytest.mark.parametrize("alpha, mixture_value, stock_value", [(0.05, 46.795, 51.254), (0.95, 9.831, 12.171)])
 def test_portfolio_example_values_of_errata_3(alpha, mixture_value, stock_value):
     loc, scale, weight = mixture([10.0, 5.0], [20.0, 5.0], [0.6, 0.4])
     assert mixture_cvar(loc, scale, weight, alpha).item() == pytest.approx(mixture_value, abs=1e-3)
@@ -177,7 +188,9 @@ def test_mixture_cvar_agrees_with_a_large_monte_carlo_estimate():
 
 
 def test_mixture_var_and_cvar_gradients_match_finite_differences():
-    loc, scale, weight = (t.clone().requires_grad_() for t in mixture([[0.0, 3.0, -2.0]], [[1.0, 0.4, 2.5]], [[0.5, 0.3, 0.2]]))
+    loc, scale, weight = (
+        t.clone().requires_grad_() for t in mixture([[0.0, 3.0, -2.0]], [[1.0, 0.4, 2.5]], [[0.5, 0.3, 0.2]])
+    )
     alpha = torch.tensor([0.15], dtype=f64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda *p: mixture_cvar(*p), (loc, scale, weight, alpha))
     assert torch.autograd.gradcheck(lambda *p: mixture_var(*p), (loc, scale, weight, alpha))
@@ -251,8 +264,10 @@ def test_tail_modules_match_their_functions_and_take_a_per_sample_alpha():
     per_sample = SCVaR(0.2)(loc, scale, weight, alpha=alpha)
     expected = torch.stack([scvar(loc[i], scale[i], weight[i], alpha[i].item()) for i in range(6)])
     torch.testing.assert_close(per_sample, expected)
-    torch.testing.assert_close(MixtureCVaR(0.2)(loc, scale, weight, alpha=alpha.unsqueeze(-1)),
-                               torch.stack([mixture_cvar(loc[i], scale[i], weight[i], alpha[i].item()) for i in range(6)]))
+    torch.testing.assert_close(
+        MixtureCVaR(0.2)(loc, scale, weight, alpha=alpha.unsqueeze(-1)),
+        torch.stack([mixture_cvar(loc[i], scale[i], weight[i], alpha[i].item()) for i in range(6)]),
+    )
     with pytest.raises(ValueError, match="alpha"):
         Expectation()(loc, scale, weight, alpha=alpha)
 
@@ -271,14 +286,18 @@ def test_upper_confidence_bound_of_an_ensemble_is_cal_mean_plus_k_std():
     loc, scale, weight = batch_of_mixtures()
     mean = (weight * loc).sum(-1)
     variance = (weight * (scale**2 + loc**2)).sum(-1) - mean**2
-    torch.testing.assert_close(UpperConfidenceBound(k=2.0, correction=0)(loc, scale, weight), mean + 2 * variance.sqrt())
+    torch.testing.assert_close(
+        UpperConfidenceBound(k=2.0, correction=0)(loc, scale, weight), mean + 2 * variance.sqrt()
+    )
 
 
 def test_max_risk_is_at_least_scvar_and_the_mixture_cvar():
     loc, scale, weight = mixture([[-10.0, 6.0], [0.0, 1.0]], [[9.0, 0.2], [1.0, 3.0]], [[0.9, 0.1], [0.5, 0.5]])
     measure = MaxRisk(SCVaR(0.1), MixtureCVaR(0.1))
     value = measure(loc, scale, weight)
-    torch.testing.assert_close(value, torch.maximum(scvar(loc, scale, weight, 0.1), mixture_cvar(loc, scale, weight, 0.1)))
+    torch.testing.assert_close(
+        value, torch.maximum(scvar(loc, scale, weight, 0.1), mixture_cvar(loc, scale, weight, 0.1))
+    )
     assert value[0].item() == pytest.approx(7.2961, abs=1e-4)  # the counterexample: the mixture CVaR wins
     assert measure.uses_alpha and measure.alpha == 0.1
 
@@ -321,7 +340,12 @@ def test_bad_mixtures_are_rejected_with_the_argument_named():
 
 @pytest.mark.parametrize(
     "arguments, match",
-    [((-1, 0.99, 1000), "cost_limit"), ((10, 0.0, 1000), "gamma"), ((10, 0.99, 0), "horizon"), ((10, 0.99, 2.5), "horizon")],
+    [
+        ((-1, 0.99, 1000), "cost_limit"),
+        ((10, 0.0, 1000), "gamma"),
+        ((10, 0.99, 0), "horizon"),
+        ((10, 0.99, 2.5), "horizon"),
+    ],
 )
 def test_discounted_threshold_rejects_impossible_numbers(arguments, match):
     with pytest.raises(ValueError, match=match):

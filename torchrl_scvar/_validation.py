@@ -11,6 +11,7 @@ Checking tensor values needs a device synchronisation. On a GPU hot path where t
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 
@@ -29,6 +30,18 @@ def set_validate_args(value: bool) -> None:
     _VALIDATE = bool(value)
 
 
+@contextlib.contextmanager
+def validation(enabled: bool):
+    """Within the block, the value checks are on (``True``) or off; restored after. The losses switch them off
+    around their hot path, whose mixtures come from heads that are valid by construction."""
+    global _VALIDATE
+    previous, _VALIDATE = _VALIDATE, bool(enabled)
+    try:
+        yield
+    finally:
+        _VALIDATE = previous
+
+
 def validate_args_enabled() -> bool:
     """Whether the value checks of the public functions are on."""
     return _VALIDATE
@@ -43,7 +56,9 @@ def check_probability(value: float | Tensor, name: str, *, low_open: bool = True
             return
         bad = torch.isnan(value) | (value <= 0 if low_open else value < 0) | (value >= 1 if high_open else value > 1)
         if bool(bad.any()):
-            raise ValueError(f"{name} must lie in {interval}; got values from {value.min().item()} to {value.max().item()}.")
+            raise ValueError(
+                f"{name} must lie in {interval}; got values from {value.min().item()} to {value.max().item()}."
+            )
         return
     if not isinstance(value, numbers.Real) or value != value:
         raise ValueError(f"{name} must be a number in {interval}; got {value!r}.")
@@ -65,7 +80,9 @@ def check_mixture(loc: Tensor, scale: Tensor, weight: Tensor | None = None, *, p
     if len(set(shapes.values())) != 1:
         raise ValueError(f"{', '.join(names)} must have the same shape [*batch, K]; got {shapes}.")
     if loc.ndim == 0 or loc.shape[-1] < 1:
-        raise ValueError(f"{names[0]} must have a component axis (the last) of size K >= 1; got shape {shapes[names[0]]}.")
+        raise ValueError(
+            f"{names[0]} must have a component axis (the last) of size K >= 1; got shape {shapes[names[0]]}."
+        )
     if not _VALIDATE:
         return
     loc_low, loc_high = torch.aminmax(loc)
@@ -74,11 +91,15 @@ def check_mixture(loc: Tensor, scale: Tensor, weight: Tensor | None = None, *, p
     if not bool(torch.isfinite(loc_low) & torch.isfinite(loc_high)):
         raise ValueError(f"{names[0]} must be finite; got NaN or infinite entries.")
     if not bool((scale_low >= 0) & (scale_high < math.inf)):
-        raise ValueError(f"{names[1]} must be finite and >= 0; got values from {scale_low.item()} to {scale_high.item()}.")
+        raise ValueError(
+            f"{names[1]} must be finite and >= 0; got values from {scale_low.item()} to {scale_high.item()}."
+        )
     if weight is not None:
         weight_low, weight_high = torch.aminmax(weight)
         if not bool((weight_low >= 0) & (weight_high < math.inf)):
-            raise ValueError(f"{names[2]} must be finite and >= 0; got values from {weight_low.item()} to {weight_high.item()}.")
+            raise ValueError(
+                f"{names[2]} must be finite and >= 0; got values from {weight_low.item()} to {weight_high.item()}."
+            )
         deviation = (weight.sum(-1) - 1).abs()
         if bool((deviation > WEIGHT_SUM_TOLERANCE).any()):
             worst = weight.sum(-1).flatten()[deviation.flatten().argmax()].item()

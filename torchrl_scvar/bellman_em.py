@@ -83,9 +83,7 @@ def bellman_em_target(
     check_mixture(next_loc, next_scale, next_weight, prefix="next_")
     batch_shape = loc.shape[:-1]
     if next_loc.shape[:-1] != batch_shape:
-        raise ValueError(
-            f"next_loc must share the batch shape {list(batch_shape)} of loc; got {list(next_loc.shape)}."
-        )
+        raise ValueError(f"next_loc must share the batch shape {list(batch_shape)} of loc; got {list(next_loc.shape)}.")
     cost = check_batch_entry(cost, "cost", batch_shape).to(loc.dtype)
     terminated = check_batch_entry(terminated, "terminated", batch_shape).bool()
     check_probability(gamma, "gamma", low_open=False)

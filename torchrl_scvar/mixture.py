@@ -327,6 +327,9 @@ def _solve_quantile(prob: Tensor, loc: Tensor, scale: Tensor, weight: Tensor, ma
     root = (weight * component_quantile.clamp(low.unsqueeze(-1), high.unsqueeze(-1))).sum(-1)
     root = torch.where(torch.isfinite(low), root, low)
     solving = torch.isfinite(low) & torch.isfinite(high) & (high > low)
+    # Newton steps, replaced by bisection where they leave the bracket or do not halve the step before last
+    # (Newton can cycle between the two sides of a component's shoulder).
+    step_before_last = high - low
     for _ in range(max_iter):
         if not bool(solving.any()):
             break
@@ -335,9 +338,16 @@ def _solve_quantile(prob: Tensor, loc: Tensor, scale: Tensor, weight: Tensor, ma
         density = (weight * _normal_pdf(standardized) / scale).sum(-1)
         low = torch.where(error < 0, root, low)
         high = torch.where(error > 0, root, high)
-        newton = root - error / density
-        inside = torch.isfinite(newton) & (newton > low) & (newton < high)
-        candidate = torch.where(inside, newton, 0.5 * (low + high))
+        newton_step = error / density
+        newton = root - newton_step
+        use_newton = (
+            torch.isfinite(newton)
+            & (newton > low)
+            & (newton < high)
+            & (2 * newton_step.abs() <= step_before_last.abs())
+        )
+        candidate = torch.where(use_newton, newton, 0.5 * (low + high))
+        step_before_last = torch.where(solving, root - candidate, step_before_last)
         converged = (error.abs() <= 1e-14) | (high - low <= 1e-13 * (1 + root.abs())) | (candidate == root)
         solving = solving & ~converged
         root = torch.where(solving, candidate, root)
@@ -380,12 +390,17 @@ def wasserstein1_to_samples(loc: Tensor, scale: Tensor, weight: Tensor, samples:
     levels = torch.arange(n + 1, dtype=torch.float64, device=loc.device) / n
     expand = (*loc.shape[:-1], 1, loc.shape[-1])
     quantiles = _solve_quantile(
-        levels.expand(*loc.shape[:-1], n + 1), loc.unsqueeze(-2).expand(expand), scale.unsqueeze(-2).expand(expand),
+        levels.expand(*loc.shape[:-1], n + 1),
+        loc.unsqueeze(-2).expand(expand),
+        scale.unsqueeze(-2).expand(expand),
         weight.unsqueeze(-2).expand(expand),
     )
     quantiles[..., 0], quantiles[..., -1] = -math.inf, math.inf
     low_level, high_level = levels[:-1], levels[1:]
-    cdf = (weight.unsqueeze(-2) * torch.special.ndtr((sorted_samples.unsqueeze(-1) - loc.unsqueeze(-2)) / scale.unsqueeze(-2))).sum(-1)
+    cdf = (
+        weight.unsqueeze(-2)
+        * torch.special.ndtr((sorted_samples.unsqueeze(-1) - loc.unsqueeze(-2)) / scale.unsqueeze(-2))
+    ).sum(-1)
     level = torch.minimum(torch.maximum(cdf, low_level), high_level)
     point = torch.minimum(torch.maximum(sorted_samples, quantiles[..., :-1]), quantiles[..., 1:])
     tail_at_point = _upper_partial_expectation(point, loc, scale, weight)
@@ -420,7 +435,9 @@ def wasserstein1_between(
     check_mixture(loc, scale, weight)
     check_mixture(other_loc, other_scale, other_weight, prefix="other_")
     if loc.shape[:-1] != other_loc.shape[:-1]:
-        raise ValueError(f"both mixtures must share the batch shape; got {list(loc.shape)} and {list(other_loc.shape)}.")
+        raise ValueError(
+            f"both mixtures must share the batch shape; got {list(loc.shape)} and {list(other_loc.shape)}."
+        )
     check_positive_int(num_points, "num_points", minimum=3)
     first = [t.double() for t in (loc, scale, weight)]
     second = [t.double() for t in (other_loc, other_scale, other_weight)]

@@ -16,7 +16,9 @@ SCVaR (Eq. 9) is the largest component CVaR. It is *not* an upper bound of the m
 
 from __future__ import annotations
 
+import functools
 import math
+import statistics
 
 import torch
 from torch import Tensor, nn
@@ -50,11 +52,20 @@ def gaussian_cvar_factor(alpha: float | Tensor) -> Tensor:
     """
     check_probability(alpha, "alpha")
     if not isinstance(alpha, Tensor):
-        alpha = torch.tensor(alpha, dtype=torch.float64)
+        return torch.tensor(_gaussian_cvar_factor_of_number(float(alpha)), dtype=torch.float64)
     quantile = torch.special.ndtri(1 - alpha)
     # At alpha = 1 the quantile is -inf and the density 0; the clamp keeps the gradient finite there.
     quantile = quantile.clamp_min(-40.0)
     return torch.exp(-0.5 * quantile.square()) / math.sqrt(2 * math.pi) / alpha
+
+
+@functools.lru_cache(maxsize=64)
+def _gaussian_cvar_factor_of_number(alpha: float) -> float:
+    return (
+        math.exp(-0.5 * statistics.NormalDist().inv_cdf(1 - alpha) ** 2) / math.sqrt(2 * math.pi) / alpha
+        if alpha < 1
+        else 0.0
+    )
 
 
 def gaussian_cvar(loc: Tensor, scale: Tensor, alpha: float | Tensor) -> Tensor:
@@ -70,8 +81,10 @@ def gaussian_cvar(loc: Tensor, scale: Tensor, alpha: float | Tensor) -> Tensor:
             f"{getattr(scale, 'shape', type(scale))}."
         )
     check_mixture(loc.unsqueeze(-1), scale.unsqueeze(-1))
-    factor = gaussian_cvar_factor(alpha).to(loc)
-    return loc + scale * factor
+    if not isinstance(alpha, Tensor):
+        check_probability(alpha, "alpha")
+        return loc + scale * _gaussian_cvar_factor_of_number(float(alpha))
+    return loc + scale * gaussian_cvar_factor(alpha).to(loc)
 
 
 def _component_alpha(alpha: float | Tensor, loc: Tensor) -> float | Tensor:

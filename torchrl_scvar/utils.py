@@ -19,7 +19,8 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 28, trim_threshold: int =
     activation) page-faults anew on each update. Raising the mmap and trim thresholds keeps that memory in the
     heap. Measured on a 2-core VM: the Bellman-EM target of batch 256, M = 500, K = 4 went from ~4.4 ms to
     ~2.8 ms; see ``docs/benchmarks.md``. Process-wide and irreversible, so it is called by the recipes and
-    benchmarks, never on import. The same effect: ``MALLOC_MMAP_THRESHOLD_=268435456 MALLOC_TRIM_THRESHOLD_=1073741824``.
+    benchmarks, never on import. The same effect from the shell:
+    ``MALLOC_MMAP_THRESHOLD_=268435456 MALLOC_TRIM_THRESHOLD_=1073741824``.
 
     Returns:
         Whether the thresholds were set (False where the C library is not glibc).
@@ -30,4 +31,6 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 28, trim_threshold: int =
     libc = ctypes.CDLL(name)
     if not hasattr(libc, "mallopt"):
         return False
-    return bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, trim_threshold))
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(
+        libc.mallopt(_M_TRIM_THRESHOLD, trim_threshold)
+    )

@@ -1,0 +1,61 @@
+"""Cost of the Bellman-EM target (batch 256, M = 500, K = 4, sampling included) next to one plain SAC update of the
+same batch. Goal on the 2-core CPU: at most 3 ms.
+
+    python benchmarks/bench_bellman_em.py [--device cuda] [--default-allocator]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from benchmarks._timing import describe_machine, make_sac_update, median_ms
+from torchrl_scvar import bellman_em_target, set_validate_args
+from torchrl_scvar.utils import configure_cpu_allocator
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--samples", type=int, default=500)
+    parser.add_argument("--components", type=int, default=4)
+    parser.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc thresholds alone")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    tuned = not args.default_allocator and configure_cpu_allocator()
+    generator = torch.Generator().manual_seed(0)
+    shape = (args.batch, args.components)
+
+    def mixture():
+        return (
+            (torch.randn(shape, generator=generator) * 3).to(device),
+            (torch.rand(shape, generator=generator) + 0.1).to(device),
+            torch.softmax(torch.randn(shape, generator=generator), -1).to(device),
+        )
+
+    current, target = mixture(), mixture()
+    cost = torch.rand(args.batch, 1, generator=generator).to(device)
+    terminated = (torch.rand(args.batch, 1, generator=generator) < 0.05).to(device)
+    print(f"# {describe_machine(device)}; glibc allocator tuned: {tuned}")
+    for validate in (True, False):
+        set_validate_args(validate)
+        for method in ("allocate", "stratified"):
+            elapsed = median_ms(
+                lambda method=method: bellman_em_target(
+                    *current, *target, cost, terminated, gamma=0.99, blend=0.6, num_samples=args.samples, method=method
+                ),
+                device,
+            )
+            print(
+                f"bellman_em_target  B={args.batch} M={args.samples} K={args.components} {method:10s} "
+                f"validate={validate!s:5s}: {elapsed:6.2f} ms"
+            )
+    set_validate_args(True)
+    sac = median_ms(make_sac_update("sac", device, args.batch), device, repeats=100)
+    print(f"one plain SAC update (256x256, batch {args.batch}):                      {sac:6.2f} ms")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""ERRATA 6 through the real loss and network: the one-state crash chain (each step crashes with probability 0.2,
+cost 4, terminal; else cost 0 and the chain goes on; gamma 0.8, true mean return 2.2222; K = 4, M = 200, 512
+transitions a batch). The return law has atoms at 4 * 0.8^n with probabilities 0.2 * 0.8^n."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+from torchrl.objectives import SoftUpdate
+
+from torchrl_scvar import mixture_moments, wasserstein1_to_samples
+from torchrl_scvar.modules import make_qvalue, make_sac_actor
+from torchrl_scvar.objectives import make_safe_sac_loss
+
+GAMMA, BATCH, TRUE_MEAN = 0.8, 512, 0.8 / 0.36
+
+
+def train_on_the_crash_chain(regression, blend, updates, seed):
+    torch.manual_seed(seed)
+    spec = Bounded(-torch.ones(1), torch.ones(1), (1,))
+    loss = make_safe_sac_loss(
+        "gmm_ssac",
+        make_sac_actor(1, spec, (8,)),
+        make_qvalue(1, 1, (8,)),
+        observation_dim=1,
+        action_dim=1,
+        threshold=1.0,
+        gamma=GAMMA,
+        hidden=(64, 64),
+        num_samples=200,
+        blend=blend,
+        regression=regression,
+        loc_range=(0.0, 4.0),
+    )
+    constraint = loss.constraint
+    optimizer = torch.optim.Adam(constraint.cost_critic_network_params.values(True, True), lr=1e-3)
+    updater = SoftUpdate(loss, tau=0.05)
+    observation = torch.ones(BATCH, 1)
+    # The last third at a fifth of the learning rate: the targets are noisy, and the fixed point is what is measured.
+    schedule = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=[2 * updates // 3], gamma=0.2)
+    for _ in range(updates):
+        crash = torch.rand(BATCH, 1) < 0.2
+        action = spec.rand((BATCH,))
+        batch = TensorDict(
+            {
+                "observation": observation,
+                "action": action,
+                "next": {
+                    "observation": observation,
+                    "action": spec.rand((BATCH,)),
+                    "cost": 4.0 * crash,
+                    "terminated": crash,
+                },
+            },
+            [BATCH],
+        )
+        optimizer.zero_grad()
+        constraint.cost_critic_loss(batch).mean().backward()
+        optimizer.step()
+        schedule.step()
+        updater.step()
+    # Read from the target critic: its Polyak average is steadier than the online critic's last step.
+    with torch.no_grad():
+        query = TensorDict({"observation": torch.ones(1, 1), "action": torch.zeros(1, 1)}, [1])
+        mixture = constraint.cost_critic.mixture(
+            constraint._critic_output(query, constraint.target_cost_critic_network_params)
+        )
+    returns = 4 * GAMMA ** torch.distributions.Geometric(probs=torch.tensor(0.2)).sample((100000,))
+    return mixture, mixture_moments(*mixture)[0].item(), wasserstein1_to_samples(*mixture, returns[None]).item()
+
+
+@pytest.mark.parametrize("blend, seed", [(0.6, 0), (1.0, 4)])
+def test_moments_regression_recovers_the_mean_and_finds_the_crash_component(blend, seed):
+    (loc, scale, weight), mean, distance = train_on_the_crash_chain("moments", blend, 900, seed)
+    assert mean == pytest.approx(TRUE_MEAN, rel=0.03)
+    crash = (loc - 4.0).abs().argmin()
+    assert abs(loc[0, crash].item() - 4.0) < 0.1
+    assert weight[0, crash].item() == pytest.approx(0.2, abs=0.05)
+    assert distance < 0.15
+
+
+def test_parameters_regression_underestimates_at_high_blend_as_measured():
+    """Pins the paper's regression (Alg. 2 step 11) as measured, so that nobody mistakes it for a bug.
+
+    At beta = 1.0 after 300 updates, seeds 4-7 (docs/losses.md): learned means 1.718, 1.582, 1.544, 2.021 against
+    the true 2.222 (-23%, -29%, -31%, -9%), W1 0.65 to 0.85. Averaging each parameter over transitions loses the
+    covariance of a component's weight and location; at beta = 1 nothing of the current mixture steadies the
+    targets. The moments regression on the same protocol stays within 1% (the test above).
+    """
+    for seed in range(4, 8):
+        _, mean, distance = train_on_the_crash_chain("parameters", 1.0, 300, seed)
+        assert mean < 0.92 * TRUE_MEAN
+        assert distance > 0.5

@@ -1,0 +1,187 @@
+"""Networks: the GMM safety-critic head and the factories of actors and critics of every algorithm.
+
+All networks are TensorDict modules whose keys can be renamed. Critics over (s, a) read
+``["observation", "action"]``; the PPO value critics read ``["observation"]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.data import TensorSpec
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+
+from torchrl_scvar._validation import check_choice, check_positive_int
+from torchrl_scvar.mixture import DEFAULT_MIN_SCALE
+
+__all__ = [
+    "COST_CRITIC_KINDS",
+    "GMMHead",
+    "StackedCritic",
+    "make_cost_critic",
+    "make_qvalue",
+    "make_sac_actor",
+]
+
+COST_CRITIC_KINDS = ("scalar", "gaussian", "ensemble", "gmm")
+
+GMM_KEYS = ("cost_loc", "cost_scale", "cost_weight")
+
+
+class GMMHead(nn.Module):
+    """Maps features ``[*batch, F]`` to a K-component mixture ``(loc, scale, weight)``, each ``[*batch, K]``.
+
+    ``scale = softplus(.) + min_scale`` and ``weight = softmax(.)``. At initialisation the locations are spread
+    evenly over ``loc_range`` and every scale is half its width, so the components overlap broadly: EM keeps
+    identical components identical forever, and a component that starts far from every cost return gets no
+    responsibility and dies where it stands (where SCVaR, blind to weights, still sees it; ERRATA 4). The range
+    should cover the plausible returns, e.g. ``(0, max_cost / (1 - gamma))``.
+    """
+
+    def __init__(
+        self,
+        in_features: int,
+        num_components: int = 4,
+        *,
+        loc_range: tuple[float, float] = (0.0, 1.0),
+        min_scale: float = DEFAULT_MIN_SCALE,
+    ) -> None:
+        super().__init__()
+        check_positive_int(num_components, "num_components")
+        low, high = (float(v) for v in loc_range)
+        if not high >= low:
+            raise ValueError(f"loc_range must be (low, high) with high >= low; got {loc_range}.")
+        if not min_scale > 0:
+            raise ValueError(f"min_scale must be > 0; got {min_scale}.")
+        self.num_components, self.min_scale = num_components, min_scale
+        # One layer for the three parameter groups: [loc | raw scale | logit], each K wide.
+        self.linear = nn.Linear(in_features, 3 * num_components)
+        spacing = (high - low) / num_components
+        with torch.no_grad():
+            self.linear.weight.mul_(0.01)
+            loc_bias, scale_bias, logit_bias = self.linear.bias.view(3, num_components)
+            loc_bias.copy_(low + spacing * (torch.arange(num_components) + 0.5))
+            initial_scale = max(0.5 * (high - low) - min_scale, 1e-2)
+            scale_bias.fill_(initial_scale + math.log(-math.expm1(-initial_scale)))
+            logit_bias.zero_()
+
+    def forward(self, features: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        loc, raw_scale, logit = self.linear(features).chunk(3, dim=-1)
+        return loc, nn.functional.softplus(raw_scale) + self.min_scale, torch.softmax(logit, dim=-1)
+
+
+class _Trunk(nn.Module):
+    """An MLP over the concatenated inputs, then a head."""
+
+    def __init__(self, in_features: int, hidden: Sequence[int], head: nn.Module | int) -> None:
+        super().__init__()
+        out = hidden[-1] if hidden else in_features
+        self.body = (
+            MLP(
+                in_features=in_features,
+                out_features=out,
+                num_cells=list(hidden[:-1]),
+                activation_class=nn.ReLU,
+                activate_last_layer=True,
+            )
+            if hidden
+            else nn.Identity()
+        )
+        self.head = head if isinstance(head, nn.Module) else nn.Linear(out, head)
+
+    def forward(self, *inputs: Tensor):
+        return self.head(self.body(torch.cat(inputs, dim=-1)))
+
+
+class StackedCritic(nn.Module):
+    """Independent critics over the same input, outputs stacked on the last axis: the WC-SAC mean and variance
+    critics (two separate networks, as in the official code), the second passed through softplus."""
+
+    def __init__(self, in_features: int, hidden: Sequence[int]) -> None:
+        super().__init__()
+        self.mean = _Trunk(in_features, hidden, 1)
+        self.variance = _Trunk(in_features, hidden, 1)
+
+    def forward(self, *inputs: Tensor) -> tuple[Tensor, Tensor]:
+        return self.mean(*inputs), nn.functional.softplus(self.variance(*inputs))
+
+
+def make_sac_actor(
+    observation_dim: int,
+    action_spec: TensorSpec,
+    hidden: Sequence[int] = (256, 256),
+    *,
+    risk_level_head: bool = False,
+    observation_key: NestedKey = "observation",
+) -> ProbabilisticActor:
+    """SAC's tanh-Gaussian actor. With ``risk_level_head`` the network also outputs ``"risk_level"``, a
+    state-dependent tail level alpha(s) in (0, 1) (sigmoid), for the adaptive-alpha variant (paper E.6)."""
+    action_dim = action_spec.shape[-1]
+    out_features = 2 * action_dim + int(risk_level_head)
+    trunk = _Trunk(observation_dim, hidden, out_features)
+    keys = ["loc", "scale"] + (["risk_level"] if risk_level_head else [])
+    module = TensorDictModule(_ActorHead(trunk, action_dim, risk_level_head), in_keys=[observation_key], out_keys=keys)
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=False,
+    )
+
+
+class _ActorHead(nn.Module):
+    def __init__(self, trunk: nn.Module, action_dim: int, risk_level_head: bool) -> None:
+        super().__init__()
+        self.trunk, self.action_dim, self.risk_level_head = trunk, action_dim, risk_level_head
+        self.split = NormalParamExtractor()
+
+    def forward(self, observation: Tensor):
+        out = self.trunk(observation)
+        loc, scale = self.split(out[..., : 2 * self.action_dim])
+        if not self.risk_level_head:
+            return loc, scale
+        # Kept inside (0, 1): alpha = 0 is the worst case, where the CVaR factor diverges.
+        return loc, scale, torch.sigmoid(out[..., -1:]).clamp(1e-3, 1 - 1e-3)
+
+
+def make_qvalue(observation_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:
+    """SAC's Q(s, a) network, writing ``"state_action_value"``."""
+    return ValueOperator(_Trunk(observation_dim + action_dim, hidden, 1), in_keys=["observation", "action"])
+
+
+def make_cost_critic(
+    kind: str,
+    in_features: int,
+    hidden: Sequence[int] = (256, 256),
+    *,
+    num_components: int = 4,
+    loc_range: tuple[float, float] = (0.0, 1.0),
+    min_scale: float = DEFAULT_MIN_SCALE,
+    in_keys: Sequence[NestedKey] = ("observation", "action"),
+) -> TensorDictModule:
+    """A cost critic network of one kind (see :mod:`torchrl_scvar.objectives.cost_critics`).
+
+    - ``"scalar"``: writes ``"cost_value"`` ``[*batch, 1]`` (SAC-Lag; one member of a CAL ensemble).
+    - ``"gaussian"``: writes ``"cost_value"`` and ``"cost_variance"`` (WC-SAC).
+    - ``"gmm"``: writes ``"cost_loc"``, ``"cost_scale"``, ``"cost_weight"`` ``[*batch, K]``.
+
+    ``in_features`` is the size of the concatenated inputs (observation + action for (s, a) critics, the
+    observation for PPO's state critics). An ensemble (CAL) is one ``"scalar"`` network replicated by the loss.
+    """
+    check_choice(kind, "kind", COST_CRITIC_KINDS)
+    in_keys = list(in_keys)
+    if kind in ("scalar", "ensemble"):
+        return TensorDictModule(_Trunk(in_features, hidden, 1), in_keys=in_keys, out_keys=["cost_value"])
+    if kind == "gaussian":
+        return TensorDictModule(
+            StackedCritic(in_features, hidden), in_keys=in_keys, out_keys=["cost_value", "cost_variance"]
+        )
+    head = GMMHead(hidden[-1] if hidden else in_features, num_components, loc_range=loc_range, min_scale=min_scale)
+    return TensorDictModule(_Trunk(in_features, hidden, head), in_keys=in_keys, out_keys=list(GMM_KEYS))

@@ -1,0 +1,256 @@
+"""Cost critics: how each kind reads a cost distribution out of its network and how it is trained.
+
+Every kind describes its prediction as a mixture ``(loc, scale, weight)`` ``[*batch, K]`` (see
+:mod:`torchrl_scvar.risk`), so any risk measure applies to any critic:
+
+============  ============================================  ===================================================
+kind          prediction                                    training
+============  ============================================  ===================================================
+scalar        E[C] as a point (K = 1, scale 0)              TD(0) regression (SAC-Lag)
+gaussian      N(mean, variance) (K = 1)                     WC-SAC's mean and variance critics
+ensemble      E point estimates (K = E, weights 1/E)        one TD(0) target per member (CAL)
+gmm           K-component mixture                           Bellman-EM targets, then regression (GMM-SSAC)
+============  ============================================  ===================================================
+
+A kind never owns the network's parameters: :class:`~torchrl_scvar.objectives.CostConstraint` converts the
+network to functional form (with target parameters) and hands its outputs to the kind.
+"""
+
+from __future__ import annotations
+
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import Tensor
+
+from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
+from torchrl_scvar.bellman_em import bellman_em_target, blend_sizes
+from torchrl_scvar.mixture import DEFAULT_MIN_SCALE, SAMPLING_METHODS
+
+__all__ = [
+    "CostCritic",
+    "EnsembleCostCritic",
+    "GMMCostCritic",
+    "GaussianCostCritic",
+    "REGRESSIONS",
+    "ScalarCostCritic",
+]
+
+REGRESSIONS = ("parameters", "moments")
+
+# WC-SAC clips variances to this range (official code).
+_VARIANCE_RANGE = (1e-8, 1e8)
+
+
+class CostCritic:
+    """Base of the cost-critic kinds. ``network`` is the TensorDict module whose outputs the kind reads.
+
+    Attributes:
+        num_members: how many copies of the network the loss keeps (an ensemble's size, else 1).
+        num_components: K of the mixture the kind reports.
+    """
+
+    num_members = 1
+    expected_outputs = 1
+
+    def __init__(self, network: TensorDictModule) -> None:
+        if not isinstance(network, TensorDictModule):
+            raise ValueError(f"network must be a tensordict.nn.TensorDictModule; got {type(network).__name__}.")
+        if len(network.out_keys) != self.expected_outputs:
+            raise ValueError(
+                f"a {type(self).__name__} network writes {self.expected_outputs} entries; "
+                f"got out_keys {network.out_keys}."
+            )
+        self.network = network
+        self.out_keys = list(network.out_keys)
+
+    @property
+    def num_components(self) -> int:
+        return self.num_members
+
+    def mixture(self, output: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+        """The predicted cost-return distribution, ``(loc, scale, weight)`` ``[*batch, K]``."""
+        raise NotImplementedError
+
+    def regression_loss(
+        self, prediction: TensorDictBase, bootstrap: TensorDictBase, cost: Tensor, terminated: Tensor, gamma: float
+    ) -> Tensor:
+        """Per-sample training loss ``[*batch]``.
+
+        Args:
+            prediction: the network's output at (s, a), with gradient.
+            bootstrap: the target network's output at (s', a'), a' from the current policy.
+            cost, terminated: ``[*batch, 1]``; a time-limit truncation is not terminal.
+            gamma: the cost discount.
+        """
+        raise NotImplementedError
+
+
+def _td_target(cost: Tensor, terminated: Tensor, gamma: float, value: Tensor) -> Tensor:
+    return cost + gamma * (~terminated) * value
+
+
+class ScalarCostCritic(CostCritic):
+    """A TD(0) critic of the expected cost return (SAC-Lag): ``0.5 (Q_c - (c + gamma Q_c'))^2``."""
+
+    def mixture(self, output):
+        value = output.get(self.out_keys[0])
+        return value, value.new_zeros(value.shape), value.new_ones(value.shape)
+
+    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
+        target = _td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0]))
+        return 0.5 * (prediction.get(self.out_keys[0]) - target.detach()).square().squeeze(-1)
+
+
+class GaussianCostCritic(CostCritic):
+    """WC-SAC's Gaussian cost critic: a mean critic and a separate variance critic (official ``wcsac.py``).
+
+    Mean target ``c + gamma Q_c'``; variance target
+    ``c^2 + 2 gamma c Q_c' + gamma^2 V' + gamma^2 Q_c'^2 - Q_c^2`` (the second moment of the return minus the
+    squared current mean), both clipped to [1e-8, 1e8]; variance loss ``0.5 (V + V_t - 2 sqrt(V V_t))``, half the
+    squared difference of standard deviations. Unlike the official code, the bootstrap terms of the variance
+    target are masked at terminal transitions as the mean's are (the official code leaves them unmasked, which
+    only matters on tasks with terminal states).
+    """
+
+    expected_outputs = 2
+
+    def mixture(self, output):
+        mean = output.get(self.out_keys[0])
+        variance = output.get(self.out_keys[1]).clamp(*_VARIANCE_RANGE)
+        return mean, variance.sqrt(), mean.new_ones(mean.shape)
+
+    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
+        mean, variance = (prediction.get(key) for key in self.out_keys)
+        next_mean, next_variance = (bootstrap.get(key).detach() for key in self.out_keys)
+        live = (~terminated).to(cost.dtype)
+        mean_target = cost + gamma * live * next_mean
+        variance_target = (
+            cost.square()
+            + 2 * gamma * live * cost * next_mean
+            + gamma**2 * live * (next_variance.clamp(*_VARIANCE_RANGE) + next_mean.square())
+            - mean.detach().square()
+        ).clamp(*_VARIANCE_RANGE)
+        variance = variance.clamp(*_VARIANCE_RANGE)
+        mean_loss = 0.5 * (mean - mean_target).square()
+        variance_loss = 0.5 * (variance + variance_target - 2 * (variance * variance_target).sqrt())
+        return (mean_loss + variance_loss).squeeze(-1)
+
+
+class EnsembleCostCritic(CostCritic):
+    """CAL's ensemble of ``num_members`` independent TD(0) cost critics, each regressed on its own target
+    ``c + gamma Q_c,i'`` (official ``cal.py`` with its default ``intrgt_max=False``). The loss keeps the members
+    as copies of one scalar network with separately initialised parameters."""
+
+    def __init__(self, network: TensorDictModule, num_members: int = 4) -> None:
+        super().__init__(network)
+        check_positive_int(num_members, "num_members")
+        self.num_members = num_members
+
+    def mixture(self, output):
+        # [E, *batch, 1] from the vmapped members -> E equal-weight points [*batch, E].
+        members = output.get(self.out_keys[0]).squeeze(-1).movedim(0, -1)
+        return members, members.new_zeros(members.shape), members.new_full(members.shape, 1 / self.num_members)
+
+    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
+        target = _td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0]))
+        return 0.5 * (prediction.get(self.out_keys[0]) - target.detach()).square().squeeze(-1).mean(0)
+
+
+class GMMCostCritic(CostCritic):
+    """The GMM safety critic of GMM-SSAC (Section 3.2, Alg. 2).
+
+    Its target is the Bellman-EM mixture (:func:`~torchrl_scvar.bellman_em_target`) started from the current
+    prediction at (s, a), with the target critic's mixture at (s', a'). Two regressions (ERRATA 6):
+
+    - ``"parameters"`` (the paper, Alg. 2 step 11): ``sum_k (mu_k - mu*_k)^2 + (sigma_k - sigma*_k)^2 +
+      (w_k - w*_k)^2``. The network then learns E[mu_k], E[sigma_k], E[w_k] over transitions separately, which
+      loses their covariance: it underestimates the cost where a rare transition pulls a component up and heavier.
+    - ``"moments"`` (ours): the network converges to the pooled EM solution, the per-component sufficient
+      statistics ``(w, w mu, w (sigma^2 + mu^2))`` averaged over transitions (which is EM on the pooled samples,
+      so the mixture keeps the mean). The loss writes those statistics per parameter, each weighted by the
+      target's weight ``w*``::
+
+          (w - w*)^2 + w* ((mu - mu*) / s)^2 + w* ((sigma^2 - (sigma*^2 + (mu* - mu)^2)) / s^2)^2
+
+      (``mu`` in the last term detached; ``s`` the batch's root-mean-square target return, detached). Its
+      minimiser over transitions is ``w = E[w*]``, ``mu = E[w* mu*] / E[w*]`` and ``sigma^2 = E[w* (sigma*^2 +
+      (mu* - mu)^2)] / E[w*]``: the pooled statistics. Squared errors on the raw statistics have the same
+      minimiser but couple each weight to its component's location (``d(w mu)/d mu = w``): under gradient steps
+      light components then hand their mass to their neighbours and the mixture collapses (measured on the
+      crash chain of ERRATA 6: one component of weight 0.97).
+
+    Args:
+        network: writes ``loc``, ``scale``, ``weight`` ``[*batch, K]`` (in that order).
+        num_components: K (checked against the network's output at first use).
+        blend, num_samples, em_iters, method, min_scale: see :func:`~torchrl_scvar.bellman_em_target`
+            (Table 1: beta 0.6, M 500, one EM iteration).
+        regression: ``"parameters"`` (default) or ``"moments"``.
+    """
+
+    expected_outputs = 3
+
+    def __init__(
+        self,
+        network: TensorDictModule,
+        num_components: int = 4,
+        *,
+        blend: float = 0.6,
+        num_samples: int = 500,
+        em_iters: int = 1,
+        method: str = "allocate",
+        regression: str = "parameters",
+        min_scale: float = DEFAULT_MIN_SCALE,
+    ) -> None:
+        super().__init__(network)
+        check_positive_int(num_components, "num_components")
+        check_probability(blend, "blend", low_open=False)
+        blend_sizes(num_samples, blend)
+        check_positive_int(em_iters, "em_iters")
+        check_choice(method, "method", SAMPLING_METHODS)
+        check_choice(regression, "regression", REGRESSIONS)
+        self._num_components = num_components
+        self.blend, self.num_samples, self.em_iters = blend, num_samples, em_iters
+        self.method, self.regression, self.min_scale = method, regression, min_scale
+
+    @property
+    def num_components(self) -> int:
+        return self._num_components
+
+    def mixture(self, output):
+        loc, scale, weight = (output.get(key) for key in self.out_keys)
+        if loc.shape[-1] != self._num_components:
+            raise ValueError(
+                f"the GMM critic network outputs {loc.shape[-1]} components; num_components is {self._num_components}."
+            )
+        return loc, scale, weight
+
+    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
+        loc, scale, weight = self.mixture(prediction)
+        target = bellman_em_target(
+            loc.detach(),
+            scale.detach(),
+            weight.detach(),
+            *self.mixture(bootstrap),
+            cost,
+            terminated,
+            gamma=gamma,
+            blend=self.blend,
+            num_samples=self.num_samples,
+            em_iters=self.em_iters,
+            method=self.method,
+            min_scale=self.min_scale,
+        )
+        if self.regression == "parameters":
+            return sum((value - goal).square() for value, goal in zip((loc, scale, weight), target, strict=True)).sum(
+                -1
+            )
+        goal_loc, goal_scale, goal_weight = target
+        rms = (goal_weight * (goal_scale.square() + goal_loc.square())).sum(-1).mean().sqrt().clamp_min(self.min_scale)
+        # Second moment about the predicted location: at the fixed point that location is the pooled mean, and the
+        # term's minimiser the pooled variance of the component.
+        spread = goal_scale.square() + (goal_loc - loc.detach()).square()
+        return (
+            (weight - goal_weight).square()
+            + goal_weight * ((loc - goal_loc) / rms).square()
+            + goal_weight * ((scale.square() - spread) / rms.square()).square()
+        ).sum(-1)

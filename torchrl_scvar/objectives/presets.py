@@ -1,0 +1,271 @@
+"""Every algorithm of the paper as one preset name on one code path: they differ only in the cost critic, the
+risk measure and the dual update.
+
+================== ============ ================================ ==================================================
+name               cost critic  risk                             dual / actor coefficient
+================== ============ ================================ ==================================================
+sac                none         none                             none (plain SAC)
+sac_lag            scalar TD    expectation                      kappa (softplus)
+wcsac              Gaussian     Gaussian CVaR (alpha 0.5)        kappa - damp, damp_scale 10 (official defaults)
+cal                ensemble 4   UCB mean + 0.5 std               max(0, lambda + 10 (UCB - d)), lambda = exp(p)
+gmm_ssac           GMM (K = 4)  SCVaR (alpha 0.5)                kappa (softplus)
+gmm_sac_lag        GMM          expectation of the mixture       kappa
+gmm_cal            GMM          mean + 0.5 std of the mixture    CAL's
+gmm_mc_cvar        GMM          Monte-Carlo CVaR (5000 samples)  kappa
+gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
+gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
+gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
+================== ============ ================================ ==================================================
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+
+from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
+from torchrl_scvar.mixture import DEFAULT_MIN_SCALE
+from torchrl_scvar.modules import make_cost_critic
+from torchrl_scvar.objectives.constraint import CostConstraint
+from torchrl_scvar.objectives.cost_critics import (
+    REGRESSIONS,
+    EnsembleCostCritic,
+    GaussianCostCritic,
+    GMMCostCritic,
+    ScalarCostCritic,
+)
+from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
+from torchrl_scvar.objectives.safe_sac import SafeSACLoss
+from torchrl_scvar.risk import (
+    Expectation,
+    GaussianCVaR,
+    MaxRisk,
+    MixtureCVaR,
+    MonteCarloCVaR,
+    RiskMeasure,
+    SCVaR,
+    UpperConfidenceBound,
+)
+
+__all__ = ["ALGORITHMS", "Algorithm", "make_constraint", "make_risk", "make_safe_sac_loss"]
+
+RISKS = ("expectation", "gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "ucb", "max_scvar_mixture_cvar")
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """What distinguishes one algorithm from another."""
+
+    description: str
+    cost_critic: str | None = None
+    risk: str | None = None
+    alpha: float | None = None
+    lagrange: str = "softplus"
+    augmented_scale: float = 0.0
+    nonnegative_coefficient: bool = False
+    adaptive_risk_level: bool = False
+
+    @property
+    def constrained(self) -> bool:
+        return self.cost_critic is not None
+
+
+ALGORITHMS: dict[str, Algorithm] = {
+    "sac": Algorithm("SAC without a cost term"),
+    "sac_lag": Algorithm("SAC-Lag: scalar TD cost critic, expected cost", "scalar", "expectation"),
+    "wcsac": Algorithm(
+        "WC-SAC: Gaussian cost critic (mean and variance), Gaussian CVaR",
+        "gaussian",
+        "gaussian_cvar",
+        alpha=0.5,
+        augmented_scale=10.0,
+    ),
+    "cal": Algorithm(
+        "CAL: ensemble of cost critics, UCB, conservative augmented Lagrangian",
+        "ensemble",
+        "ucb",
+        lagrange="exp",
+        augmented_scale=10.0,
+        nonnegative_coefficient=True,
+    ),
+    "gmm_ssac": Algorithm("GMM-SSAC: GMM safety critic, SCVaR", "gmm", "scvar", alpha=0.5),
+    "gmm_sac_lag": Algorithm("GMM-SAC-Lag: GMM critic, expectation of the mixture (App. E.2)", "gmm", "expectation"),
+    "gmm_cal": Algorithm(
+        "GMM-CAL: GMM critic, mean + k std of the mixture, CAL's dual (App. E.2)",
+        "gmm",
+        "ucb",
+        lagrange="exp",
+        augmented_scale=10.0,
+        nonnegative_coefficient=True,
+    ),
+    "gmm_mc_cvar": Algorithm("GMM critic, Monte-Carlo CVaR of the mixture (App. E.1)", "gmm", "mc_cvar", alpha=0.5),
+    "gmm_mixture_cvar": Algorithm("GMM critic, exact mixture CVaR", "gmm", "mixture_cvar", alpha=0.5),
+    "gmm_max_cvar": Algorithm(
+        "GMM critic, max(SCVaR, mixture CVaR) (ERRATA 2)", "gmm", "max_scvar_mixture_cvar", alpha=0.5
+    ),
+    "gmm_adaptive_alpha": Algorithm(
+        "GMM-SSAC with a state-dependent alpha(s) from an actor head (App. E.6)",
+        "gmm",
+        "scvar",
+        alpha=0.5,
+        adaptive_risk_level=True,
+    ),
+}
+
+
+def check_algorithm(name: str) -> Algorithm:
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; known: {sorted(ALGORITHMS)}.")
+    return ALGORITHMS[name]
+
+
+def make_risk(
+    name: str,
+    alpha: float | None = None,
+    *,
+    ucb_k: float = 0.5,
+    ucb_correction: int = 1,
+    mc_samples: int = 5000,
+    weight_floor: float = 0.0,
+) -> RiskMeasure:
+    """A risk measure by name: one of ``expectation``, ``gaussian_cvar``, ``scvar``, ``mixture_cvar``,
+    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``."""
+    check_choice(name, "risk", RISKS)
+    if name == "expectation":
+        return Expectation()
+    if name == "ucb":
+        return UpperConfidenceBound(ucb_k, correction=ucb_correction)
+    check_probability(alpha, "alpha")
+    if name == "gaussian_cvar":
+        return GaussianCVaR(alpha)
+    if name == "scvar":
+        return SCVaR(alpha, weight_floor=weight_floor)
+    if name == "mixture_cvar":
+        return MixtureCVaR(alpha)
+    if name == "mc_cvar":
+        return MonteCarloCVaR(alpha, num_samples=mc_samples)
+    return MaxRisk(SCVaR(alpha, weight_floor=weight_floor), MixtureCVaR(alpha))
+
+
+def make_constraint(
+    algorithm: str,
+    in_features: int,
+    threshold: float,
+    *,
+    gamma: float = 0.99,
+    alpha: float | None = None,
+    hidden: Sequence[int] = (256, 256),
+    num_components: int = 4,
+    regression: str = "parameters",
+    blend: float = 0.6,
+    num_samples: int = 500,
+    em_iters: int = 1,
+    sampling: str = "allocate",
+    min_scale: float = DEFAULT_MIN_SCALE,
+    loc_range: tuple[float, float] | None = None,
+    max_cost: float = 1.0,
+    ensemble_size: int = 4,
+    ucb_k: float = 0.5,
+    weight_floor: float = 0.0,
+    mc_samples: int = 5000,
+    augmented_scale: float | None = None,
+    lagrange_init: float = math.log(2.0),
+    fixed_lagrange: bool = False,
+    cost_critic_network: TensorDictModule | None = None,
+    in_keys: Sequence = ("observation", "action"),
+) -> CostConstraint | None:
+    """The :class:`CostConstraint` of a preset (``None`` for ``"sac"``), with a fresh cost critic network over
+    ``in_features`` inputs unless ``cost_critic_network`` is given.
+
+    ``loc_range`` spreads the GMM head's initial locations (default ``(0, max_cost / (1 - gamma))``, the range
+    of discounted cost returns when each step costs at most ``max_cost``). ``augmented_scale`` overrides the
+    preset's (WC-SAC's damp_scale, CAL's c).
+    """
+    spec = check_algorithm(algorithm)
+    if not spec.constrained:
+        return None
+    check_choice(regression, "regression", REGRESSIONS)
+    check_positive_int(num_components, "num_components")
+    check_positive_int(ensemble_size, "ensemble_size")
+    if not max_cost > 0:
+        raise ValueError(f"max_cost must be > 0; got {max_cost}.")
+    alpha = spec.alpha if alpha is None else alpha
+    risk = make_risk(
+        spec.risk,
+        alpha,
+        ucb_k=ucb_k,
+        ucb_correction=1 if spec.cost_critic == "ensemble" else 0,
+        mc_samples=mc_samples,
+        weight_floor=weight_floor,
+    )
+    if loc_range is None:
+        loc_range = (0.0, max_cost / (1 - gamma) if gamma < 1 else max_cost * 100)
+    network = cost_critic_network or make_cost_critic(
+        spec.cost_critic,
+        in_features,
+        hidden,
+        num_components=num_components,
+        loc_range=loc_range,
+        min_scale=min_scale,
+        in_keys=in_keys,
+    )
+    if spec.cost_critic == "scalar":
+        critic = ScalarCostCritic(network)
+    elif spec.cost_critic == "gaussian":
+        critic = GaussianCostCritic(network)
+    elif spec.cost_critic == "ensemble":
+        critic = EnsembleCostCritic(network, num_members=ensemble_size)
+    else:
+        critic = GMMCostCritic(
+            network,
+            num_components,
+            blend=blend,
+            num_samples=num_samples,
+            em_iters=em_iters,
+            method=sampling,
+            regression=regression,
+            min_scale=min_scale,
+        )
+    return CostConstraint(
+        critic,
+        risk,
+        threshold,
+        lagrange=LagrangeMultiplier(lagrange_init, spec.lagrange, fixed=fixed_lagrange),
+        gamma=gamma,
+        augmented_scale=spec.augmented_scale if augmented_scale is None else augmented_scale,
+        nonnegative_coefficient=spec.nonnegative_coefficient,
+        adaptive_risk_level=spec.adaptive_risk_level,
+    )
+
+
+def make_safe_sac_loss(
+    algorithm: str,
+    actor_network: ProbabilisticTensorDictSequential,
+    qvalue_network: TensorDictModule,
+    *,
+    observation_dim: int,
+    action_dim: int,
+    threshold: float = 0.0,
+    gamma: float = 0.99,
+    sac_kwargs: dict | None = None,
+    **constraint_kwargs,
+) -> SafeSACLoss:
+    """The :class:`SafeSACLoss` of a preset (see the module's table), its value estimator set to ``gamma``.
+
+    Args:
+        algorithm: a preset name, e.g. ``"gmm_ssac"``, ``"sac"``, ``"sac_lag"``, ``"wcsac"``, ``"cal"``.
+        actor_network, qvalue_network: SAC's networks (:func:`~torchrl_scvar.modules.make_sac_actor`,
+            :func:`~torchrl_scvar.modules.make_qvalue`; the adaptive-alpha preset needs the actor's risk-level head).
+        observation_dim, action_dim: sizes of the (s, a) cost critic's inputs.
+        threshold: the per-step threshold d (Eq. 19).
+        gamma: discount of rewards and costs.
+        sac_kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments.
+        **constraint_kwargs: see :func:`make_constraint`.
+    """
+    constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, **constraint_kwargs)
+    loss = SafeSACLoss(actor_network, qvalue_network, constraint, **(sac_kwargs or {}))
+    loss.make_value_estimator(gamma=gamma)
+    return loss
