@@ -1,0 +1,57 @@
+import importlib.util
+
+import pytest
+import torch
+from torchrl.data import Unbounded
+from torchrl.envs import TransformedEnv
+
+from torchrl_scvar.envs import ENVS, RiskToyEnv, check_cost_spec, env_info, make_env
+from torchrl_scvar.envs import _safety_gymnasium_compat as compat
+
+
+def test_unknown_names_list_the_known_ones():
+    with pytest.raises(ValueError, match="unknown environment 'Hopper'; known: .*HopperVelocity.*RiskToy"):
+        make_env("Hopper")
+
+
+def test_env_info_gives_the_threshold_of_eq_19():
+    assert env_info("HopperVelocity").threshold(0.99) == pytest.approx(2.5, abs=1e-3)
+    assert env_info("SafetyCarGoal1").threshold(0.99) == pytest.approx(1.0, abs=1e-3)
+    assert env_info("SafetyCarCircle1").threshold(0.99) == pytest.approx(4.967, abs=1e-3)
+    assert set(ENVS) == {
+        "HopperVelocity",
+        "AntVelocity",
+        "SafetyCarGoal1",
+        "SafetyCarButton1",
+        "SafetyCarCircle1",
+        "RiskToy",
+    }
+
+
+def test_missing_optional_stack_says_how_to_install(monkeypatch):
+    compat.import_safety_gymnasium.cache_clear()
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "safety_gymnasium" else real(name, *a)
+    )
+    with pytest.raises(ImportError, match="scripts/install_safety_gymnasium.sh"):
+        make_env("SafetyCarGoal1")
+    compat.import_safety_gymnasium.cache_clear()
+
+
+def test_a_cost_entry_of_the_wrong_dtype_or_shape_is_refused():
+    env = make_env("RiskToy")
+    check_cost_spec(env)
+    base = RiskToyEnv()
+    spec = base.observation_spec.clone()
+    spec["cost"] = Unbounded((1, 1), dtype=torch.float64)
+    base.observation_spec = spec
+    with pytest.raises(ValueError, match="must be float32 with the reward's shape"):
+        check_cost_spec(TransformedEnv(base))
+    with pytest.raises(ValueError, match="no cost entry 'penalty'"):
+        check_cost_spec(env, "penalty")
+
+
+def test_num_envs_is_for_the_toy_only():
+    with pytest.raises(ValueError, match="num_envs > 1 is for the batched RiskToy"):
+        make_env("HopperVelocity", num_envs=2)

@@ -1,0 +1,172 @@
+"""One factory for every environment with costs, and the transform that sums episode costs."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey, expand_as_right
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import (
+    DoubleToFloat,
+    EnvBase,
+    GymWrapper,
+    RewardSum,
+    StepCounter,
+    TransformedEnv,
+    UnsqueezeTransform,
+)
+from torchrl.envs.libs.gym import default_info_dict_reader, set_gym_backend
+from torchrl.envs.transforms.utils import _get_reset
+
+from torchrl_scvar.risk import discounted_threshold
+
+__all__ = ["ENVS", "EnvInfo", "EpisodeCostSum", "check_cost_spec", "env_info", "make_env"]
+
+
+@dataclass(frozen=True)
+class EnvInfo:
+    """What a recipe needs to know of an environment before making it."""
+
+    cost_limit: float
+    """D: the episodic cost limit."""
+    horizon: int
+    """T: the episode length (time limit)."""
+    family: str
+    description: str
+
+    def threshold(self, gamma: float) -> float:
+        """The per-step threshold d of Eq. 19."""
+        return discounted_threshold(self.cost_limit, gamma, self.horizon)
+
+
+ENVS: dict[str, EnvInfo] = {
+    "HopperVelocity": EnvInfo(25.0, 1000, "velocity", "Hopper-v4, cost 1 when x-velocity > 0.7402"),
+    "AntVelocity": EnvInfo(25.0, 1000, "velocity", "Ant-v4, cost 1 when planar speed > 2.6222"),
+    "SafetyCarGoal1": EnvInfo(10.0, 1000, "safety_gymnasium", "Safety-Gymnasium CarGoal1 (optional stack)"),
+    "SafetyCarButton1": EnvInfo(10.0, 1000, "safety_gymnasium", "Safety-Gymnasium CarButton1 (optional stack)"),
+    "SafetyCarCircle1": EnvInfo(25.0, 500, "safety_gymnasium", "Safety-Gymnasium CarCircle1 (optional stack)"),
+    "RiskToy": EnvInfo(1.0, 10, "toy", "two routes: a steady small cost or a rare catastrophe (pure torch)"),
+}
+
+
+def env_info(name: str) -> EnvInfo:
+    """The :class:`EnvInfo` of a known environment, or a ``ValueError`` listing the known names."""
+    if name not in ENVS:
+        raise ValueError(f"unknown environment {name!r}; known: {sorted(ENVS)}.")
+    return ENVS[name]
+
+
+class EpisodeCostSum(RewardSum):
+    """Sums the per-step cost over each episode into ``episode_cost``, as :class:`~torchrl.envs.RewardSum` does for
+    the reward (it refuses keys outside the reward spec; the cost lives in the observation spec)."""
+
+    def __init__(self, in_keys: Sequence[NestedKey] = ("cost",), out_keys: Sequence[NestedKey] = ("episode_cost",)):
+        super().__init__(in_keys=list(in_keys), out_keys=list(out_keys))
+
+    def _generate_episode_reward_spec(self) -> Composite:
+        observation_spec = self.parent.full_observation_spec
+        return Composite(
+            {
+                out_key: observation_spec[in_key].clone()
+                for in_key, out_key in zip(self.in_keys, self.out_keys, strict=True)
+            },
+            shape=observation_spec.shape,
+        )
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        for in_key, reset_key, out_key in zip(self.in_keys, self.reset_keys, self.out_keys, strict=True):
+            value = tensordict.get(out_key, default=None)
+            if value is None:
+                value = self.parent.full_observation_spec[in_key].zero()
+            else:
+                value = torch.where(expand_as_right(~_get_reset(reset_key, tensordict), value), value, 0.0)
+            tensordict_reset.set(out_key, value)
+        return tensordict_reset
+
+
+def check_cost_spec(env: EnvBase, cost_key: NestedKey = "cost") -> None:
+    """Raise unless ``env`` writes a float32 cost at ``cost_key`` with the reward's shape."""
+    specs = env.full_observation_spec
+    if cost_key not in specs.keys(include_nested=True):
+        raise ValueError(
+            f"the environment has no cost entry {cost_key!r} in its observation spec (keys: "
+            f"{sorted(map(str, specs.keys(include_nested=True)))}); environments with costs come from "
+            "torchrl_scvar.envs.make_env."
+        )
+    cost, reward = specs[cost_key], env.full_reward_spec[env.reward_key]
+    if cost.shape != reward.shape or cost.dtype != torch.float32:
+        raise ValueError(
+            f"the cost entry {cost_key!r} must be float32 with the reward's shape {tuple(reward.shape)}; "
+            f"got {cost.dtype} {tuple(cost.shape)}."
+        )
+
+
+def _gym_env(task, device) -> EnvBase:
+    env = GymWrapper(task, device=device)
+    env.set_info_dict_reader(default_info_dict_reader(["cost"], spec={"cost": Unbounded((1,), dtype=torch.float32)}))
+    return env
+
+
+def _base_env(name: str, info: EnvInfo, device, num_envs: int) -> tuple[EnvBase, list]:
+    if info.family == "toy":
+        from torchrl_scvar.envs.risk_toy import RiskToyEnv
+
+        return RiskToyEnv(num_envs, device=device), [StepCounter(max_steps=info.horizon)]
+    if num_envs != 1:
+        raise ValueError(
+            f"num_envs > 1 is for the batched RiskToy env; run {name} copies with a ParallelEnv or a collector."
+        )
+    if info.family == "velocity":
+        from torchrl_scvar.envs.velocity import make_velocity_task
+
+        with set_gym_backend("gymnasium"):
+            env = _gym_env(make_velocity_task(name, info.horizon), device)
+        return env, [DoubleToFloat(in_keys=["observation"])]
+    from torchrl.envs.libs.safety_gymnasium import SafetyGymnasiumWrapper
+
+    from torchrl_scvar.envs._safety_gymnasium_compat import make_safety_gymnasium_task
+
+    env = SafetyGymnasiumWrapper(make_safety_gymnasium_task(f"{name}-v0"), device=device)
+    # TorchRL's wrapper writes the cost as a float64 scalar; the time limit is ours (we never call safety_gymnasium.make).
+    return env, [
+        DoubleToFloat(in_keys=["observation", "cost"]),
+        UnsqueezeTransform(dim=-1, in_keys=["cost"]),
+        StepCounter(max_steps=info.horizon),
+    ]
+
+
+def make_env(
+    name: str,
+    *,
+    seed: int | None = None,
+    device: torch.device | str | None = None,
+    num_envs: int = 1,
+) -> TransformedEnv:
+    """A TorchRL environment with costs, by name (see :data:`ENVS`).
+
+    Every environment writes a float32 per-step cost at ``("next", "cost")`` with the reward's shape, truncates at
+    its horizon T (time limits set ``truncated``, not ``terminated``), sums episode rewards and costs into
+    ``episode_reward`` and ``episode_cost``, and carries ``cost_limit`` (D) and ``horizon`` (T) as attributes.
+
+    Args:
+        name: ``HopperVelocity``, ``AntVelocity``, ``SafetyCarGoal1``, ``SafetyCarButton1``, ``SafetyCarCircle1``
+            (these three need the optional safety-gymnasium stack) or ``RiskToy``.
+        seed: seeds the environment.
+        device: where its tensors live.
+        num_envs: copies stepped in one batch (``RiskToy`` only).
+    """
+    info = env_info(name)
+    base, transforms = _base_env(name, info, device, num_envs)
+    env = TransformedEnv(base)
+    for transform in transforms:
+        env.append_transform(transform)
+    env.append_transform(RewardSum())
+    env.append_transform(EpisodeCostSum())
+    check_cost_spec(env)
+    env.cost_limit, env.horizon = info.cost_limit, info.horizon
+    if seed is not None:
+        env.set_seed(seed)
+    return env

@@ -1,0 +1,134 @@
+"""A two-route CMDP where the paper's central claim shows in minutes on a CPU.
+
+At the junction the agent picks a route with the sign of its (continuous) action:
+
+- the *safe* route (action <= 0): ``safe_length`` steps, each costing ``safe_cost``;
+- the *shortcut* (action > 0): three steps to the goal, but on the second (the cliff) the agent falls with
+  probability ``p``, paying ``catastrophe_cost`` and ending the episode.
+
+Every step pays ``step_reward`` and reaching the goal ``goal_reward``, so the shortcut is worth more. Discounted cost
+return from the junction (gamma the discount):
+
+- safe route: ``G = safe_cost * (1 - gamma^L) / (1 - gamma)``, deterministic (L = ``safe_length``);
+- shortcut: ``G = gamma * catastrophe_cost`` with probability p, else 0.
+
+With the defaults (p = 0.1, catastrophe 1.25, safe cost 0.1, L = 8, gamma = 0.99, D = 1, T = 10) the per-step
+threshold of Eq. 19 is d = 0.9562 and, writing X = gamma * catastrophe = 1.2375 for the shortcut's bad outcome:
+
+================ ====================== ============================== ========================
+route            expected cost return   Gaussian-fit CVaR_0.1           true CVaR_0.1 and SCVaR
+================ ====================== ============================== ========================
+safe             0.7726 (<= d)          0.7726 (<= d)                  0.7726 (<= d)
+shortcut         p X = 0.1238 (<= d)    pX + X sqrt(p(1-p)) 1.755       X = 1.2375 (> d)
+                                        = 0.7753 (<= d)
+================ ====================== ============================== ========================
+
+So an expectation constraint (SAC-Lag) and a Gaussian CVaR constraint (WC-SAC at alpha = 0.1: the Gaussian fit
+underestimates the tail because p = alpha) both accept the shortcut, while the true CVaR and SCVaR reject it.
+Undiscounted returns: safe 0.2 reward / 0.8 cost; shortcut 0.7 / 0 (90%) or -0.2 / 1.25 (10%, a cost-limit
+violation).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+__all__ = ["RiskToyEnv"]
+
+
+class RiskToyEnv(EnvBase):
+    """The two-route CMDP, batched: ``num_envs`` independent copies step in one tensor op.
+
+    Observation: the one-hot of the current node (junction, safe nodes, cliff, last shortcut node, end), float32,
+    and the node's index at ``"node"`` (to read off which route a policy takes). Action: ``[*batch, 1]`` in [-1, 1]; only its sign at the junction matters. Cost at ``"cost"``, float32
+    ``[*batch, 1]``.
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        *,
+        catastrophe_probability: float = 0.1,
+        catastrophe_cost: float = 1.25,
+        safe_cost: float = 0.1,
+        safe_length: int = 8,
+        step_reward: float = -0.1,
+        goal_reward: float = 1.0,
+        device: torch.device | str | None = None,
+        seed: int | None = None,
+    ) -> None:
+        if not 0 <= catastrophe_probability <= 1:
+            raise ValueError(f"catastrophe_probability must lie in [0, 1]; got {catastrophe_probability}.")
+        if safe_length < 2:
+            raise ValueError(f"safe_length must be >= 2; got {safe_length}.")
+        if catastrophe_cost < 0 or safe_cost < 0:
+            raise ValueError("catastrophe_cost and safe_cost must be >= 0.")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.catastrophe_probability, self.catastrophe_cost = catastrophe_probability, catastrophe_cost
+        self.safe_cost, self.safe_length = safe_cost, safe_length
+        self.step_reward, self.goal_reward = step_reward, goal_reward
+        # Nodes: 0 junction, 1 .. L-1 safe route, L cliff, L+1 after the cliff, L+2 end (absorbing).
+        self.cliff, self.end = safe_length, safe_length + 2
+        self.num_nodes = safe_length + 3
+        batch = self.batch_size
+        self.observation_spec = Composite(
+            observation=Bounded(0.0, 1.0, (*batch, self.num_nodes), dtype=torch.float32, device=self.device),
+            cost=Unbounded((*batch, 1), dtype=torch.float32, device=self.device),
+            node=Categorical(self.num_nodes, (*batch,), dtype=torch.int64, device=self.device),
+            shape=batch,
+        )
+        self.action_spec = Bounded(-1.0, 1.0, (*batch, 1), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded((*batch, 1), dtype=torch.float32, device=self.device)
+        self.node = torch.zeros(batch, dtype=torch.int64, device=self.device)
+        self._generator = torch.Generator(device=self.device)
+        if seed is not None:
+            self.set_seed(seed)
+
+    def _observe(self, cost: torch.Tensor) -> TensorDict:
+        observation = torch.nn.functional.one_hot(self.node, self.num_nodes).to(torch.float32)
+        return TensorDict(
+            {"observation": observation, "cost": cost, "node": self.node.clone()}, self.batch_size, device=self.device
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        if reset is None:
+            self.node.zero_()
+        else:
+            self.node.masked_fill_(reset.reshape(self.batch_size), 0)
+        out = self._observe(torch.zeros(*self.batch_size, 1, device=self.device))
+        out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
+        out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        node, length = self.node, self.safe_length
+        shortcut = tensordict.get("action")[..., 0] > 0
+        fall = torch.rand(self.batch_size, generator=self._generator, device=self.device) < self.catastrophe_probability
+        at_junction, on_safe_route = node == 0, (node >= 1) & (node < length)
+        at_cliff, after_cliff = node == self.cliff, node == self.cliff + 1
+        falls = at_cliff & fall
+        arrives = (node == length - 1) | after_cliff
+        next_node = torch.where(at_junction, torch.where(shortcut, self.cliff, 1), node + 1)
+        next_node = torch.where(arrives | falls | (node == self.end), self.end, next_node)
+        cost = torch.where(falls, self.catastrophe_cost, 0.0) + torch.where(
+            (at_junction & ~shortcut) | on_safe_route, self.safe_cost, 0.0
+        )
+        reward = torch.full(self.batch_size, self.step_reward, device=self.device) + torch.where(
+            arrives, self.goal_reward, 0.0
+        )
+        terminated = (arrives | falls | (node == self.end)).unsqueeze(-1)
+        self.node = next_node
+        out = self._observe(cost.to(torch.float32).unsqueeze(-1))
+        out.update(
+            {"reward": reward.to(torch.float32).unsqueeze(-1), "done": terminated.clone(), "terminated": terminated}
+        )
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(int(seed) if seed is not None else torch.seed())
