@@ -130,7 +130,8 @@ def _base_env(name: str, info: EnvInfo, device, num_envs: int) -> tuple[EnvBase,
     from torchrl_scvar.envs._safety_gymnasium_compat import make_safety_gymnasium_task
 
     env = SafetyGymnasiumWrapper(make_safety_gymnasium_task(f"{name}-v0"), device=device)
-    # TorchRL's wrapper writes the cost as a float64 scalar; the time limit is ours (we never call safety_gymnasium.make).
+    # TorchRL's wrapper writes the cost as a float64 scalar; the time limit is ours (safety_gymnasium.make is not
+    # called).
     return env, [
         DoubleToFloat(in_keys=["observation", "cost"]),
         UnsqueezeTransform(dim=-1, in_keys=["cost"]),

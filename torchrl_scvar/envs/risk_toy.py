@@ -42,9 +42,9 @@ __all__ = ["RiskToyEnv"]
 class RiskToyEnv(EnvBase):
     """The two-route CMDP, batched: ``num_envs`` independent copies step in one tensor op.
 
-    Observation: the one-hot of the current node (junction, safe nodes, cliff, last shortcut node, end), float32,
-    and the node's index at ``"node"`` (to read off which route a policy takes). Action: ``[*batch, 1]`` in [-1, 1]; only its sign at the junction matters. Cost at ``"cost"``, float32
-    ``[*batch, 1]``.
+    Observation: the one-hot of the current node (junction, safe nodes, cliff, last shortcut node, end),
+    float32, and the node's index at ``"node"`` (to read off which route a policy takes). Action: ``[*batch, 1]`` in
+    [-1, 1]; only its sign at the junction matters. Cost at ``"cost"``, float32 ``[*batch, 1]``.
     """
 
     batch_locked = True
