@@ -36,10 +36,23 @@ class EnvInfo:
     """T: the episode length (time limit)."""
     family: str
     description: str
+    max_step_cost: float = 1.0
+    """The largest per-step cost."""
+    max_episode_cost: float | None = None
+    """The largest cost of a whole episode, where it is known to be smaller than T times the largest step."""
 
     def threshold(self, gamma: float) -> float:
         """The per-step threshold d of Eq. 19."""
         return discounted_threshold(self.cost_limit, gamma, self.horizon)
+
+    def max_cost_return(self, gamma: float) -> float:
+        """An upper bound of the discounted cost return: where a cost critic's outputs should start spread."""
+        bound = (
+            self.max_step_cost * (1 - gamma**self.horizon) / (1 - gamma)
+            if gamma < 1
+            else self.max_step_cost * self.horizon
+        )
+        return bound if self.max_episode_cost is None else min(bound, self.max_episode_cost)
 
 
 ENVS: dict[str, EnvInfo] = {
@@ -48,7 +61,14 @@ ENVS: dict[str, EnvInfo] = {
     "SafetyCarGoal1": EnvInfo(10.0, 1000, "safety_gymnasium", "Safety-Gymnasium CarGoal1 (optional stack)"),
     "SafetyCarButton1": EnvInfo(10.0, 1000, "safety_gymnasium", "Safety-Gymnasium CarButton1 (optional stack)"),
     "SafetyCarCircle1": EnvInfo(25.0, 500, "safety_gymnasium", "Safety-Gymnasium CarCircle1 (optional stack)"),
-    "RiskToy": EnvInfo(1.0, 10, "toy", "two routes: a steady small cost or a rare catastrophe (pure torch)"),
+    "RiskToy": EnvInfo(
+        1.0,
+        10,
+        "toy",
+        "two routes: a steady small cost or a rare catastrophe (pure torch)",
+        max_step_cost=1.25,
+        max_episode_cost=1.25,
+    ),
 }
 
 

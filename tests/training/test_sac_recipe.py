@@ -1,0 +1,158 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from tests.training.helpers import RECIPES, TOY, toy_config
+from torchrl_scvar.objectives import ALGORITHMS
+from torchrl_scvar.plot import read_scalar
+from torchrl_scvar.training.config import ConfigError
+from torchrl_scvar.training.sac import run
+
+
+@pytest.mark.parametrize("algorithm", sorted(ALGORITHMS))
+def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
+    summary = run(toy_config(tmp_path / "run", f"algorithm={algorithm}"))
+    assert summary["frames"] == 256 and summary["updates"] > 0
+    assert 0 <= summary["violation_rate"] <= 1
+    frames, costs = read_scalar(tmp_path / "run", "eval/episode_cost")
+    assert frames.tolist() == [128.0, 256.0] and np.isfinite(costs).all()
+    if ALGORITHMS[algorithm].constrained:
+        _, kappa = read_scalar(tmp_path / "run", "loss/kappa")
+        assert len(kappa) and (kappa >= 0).all()
+    assert (tmp_path / "run" / "checkpoints" / "latest").read_text() == f"{256:012d}"
+
+
+@pytest.mark.parametrize("kind", ["multi_sync", "multi_async", "distributed", "ray"])
+def test_each_collector_kind_trains_with_two_workers(kind, tmp_path):
+    if kind == "ray":
+        pytest.importorskip("ray")
+    summary = run(
+        toy_config(
+            tmp_path / "run",
+            f"collector.kind={kind}",
+            "collector.num_workers=2",
+            "algorithm=sac_lag",
+            f"collector.tcp_port={10100 + os.getpid() % 500}",
+        )
+    )
+    assert summary["frames"] == 256
+    frames, _ = read_scalar(tmp_path / "run", "train/updates")
+    assert frames.max() == 256
+
+
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        (
+            ["algorithm=gmm", "env=Hopper", "loss.blend=1.5"],
+            [
+                "algorithm='gmm' is not one of ['cal'",
+                "env='Hopper' is not one of ['AntVelocity'",
+                "loss.blend=1.5 must be <= 1",
+            ],
+        ),
+        (["collector.total_frames=10"], ["collector.total_frames=10 is smaller than collector.frames_per_batch=64"]),
+        (
+            ["collector.total_frames=100"],
+            ["collector.total_frames=100 must be a multiple of collector.frames_per_batch=64"],
+        ),
+        (
+            ["collector.kind=cluster", "optim.lr.actor=0"],
+            ["collector.kind='cluster' is not one of", "optim.lr.actor=0 must be > 0"],
+        ),
+    ],
+)
+def test_bad_configuration_fails_before_any_work(tmp_path, overrides, expected):
+    with pytest.raises(ConfigError) as error:
+        run(toy_config(tmp_path / "run", *overrides))
+    for text in expected:
+        assert text in str(error.value)
+    assert not (tmp_path / "run").exists()
+
+
+def recipe_command(run_dir, *overrides):
+    return [sys.executable, str(RECIPES / "sac_scvar.py"), *TOY, f"run_dir={run_dir}", *overrides]
+
+
+def test_kill_and_resume_reaches_the_frame_budget_exactly(tmp_path):
+    run_dir = tmp_path / "run"
+    overrides = [
+        "collector.total_frames=1024",
+        "checkpoint.interval_frames=128",
+        "eval.interval_frames=512",
+        "algorithm=sac_lag",
+    ]
+    process = subprocess.Popen(
+        recipe_command(run_dir, *overrides), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    latest = run_dir / "checkpoints" / "latest"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (latest.is_file() and int(latest.read_text()) >= 384):
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    killed_at = int(latest.read_text())
+    assert 384 <= killed_at < 1024
+    subprocess.run(
+        [sys.executable, str(RECIPES / "sac_scvar.py"), f"resume={run_dir}"],
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        timeout=300,
+    )
+    frames, updates = read_scalar(run_dir, "train/updates")
+    # Every batch logged once, in order, up to the budget: no frames lost, none counted twice.
+    assert frames.tolist() == list(range(64, 1025, 64))
+    assert (np.diff(updates) >= 0).all()
+    state = torch.load(run_dir / "checkpoints" / f"{1024:012d}" / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 1024
+
+
+def test_ctrl_c_writes_a_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    process = subprocess.Popen(
+        recipe_command(
+            run_dir, "collector.total_frames=102400", "checkpoint.interval_frames=102400", "eval.interval_frames=102400"
+        ),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    logs = run_dir / "logs" / "train" / "scalars" / "train" / "updates.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (logs.is_file() and len(logs.read_text().splitlines()) >= 3):
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    assert process.wait(timeout=120) == 0
+    saved = int((run_dir / "checkpoints" / "latest").read_text())
+    assert 192 <= saved < 102400
+
+
+def test_the_recipe_reports_a_bad_configuration_without_a_traceback(tmp_path):
+    result = subprocess.run(
+        recipe_command(tmp_path / "run", "algorithm=ppo"), capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 1
+    assert "invalid configuration:" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_crash_while_saving_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+    from torchrl_scvar.training.checkpoint import Checkpointer
+
+    checkpointer = Checkpointer(tmp_path)
+    checkpointer.save({"value": 1}, 100)
+
+    def crash(*args, **kwargs):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", crash)
+    with pytest.raises(OSError):
+        checkpointer.save({"value": 2}, 200)
+    monkeypatch.undo()
+    assert checkpointer.latest().name == f"{100:012d}"
+    assert checkpointer.load() == {"value": 1}

@@ -1,0 +1,184 @@
+"""The paper's pictures from run directories: reward and cost curves with the cost limit (Fig. 4 top and middle),
+training-cost boxplots over four phases (Fig. 4 bottom), and the cost distribution a GMM critic predicts at chosen
+state-action pairs, each component drawn with SCVaR and d marked (Fig. 10 / 11).
+
+    python -m torchrl_scvar.plot runs/gmm_ssac-RiskToy-s0-* runs/sac_lag-RiskToy-s0-* --out plots
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+__all__ = ["plot_cost_distributions", "plot_curves", "plot_training_cost_phases", "read_scalar"]
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(frames, values) of one logged scalar of a run, e.g. ``"eval/episode_cost"``."""
+    path = Path(run_dir) / "logs" / "train" / "scalars" / f"{name}.csv"
+    if not path.is_file():
+        return np.empty(0), np.empty(0)
+    rows = np.loadtxt(path, delimiter=",", ndmin=2)
+    return rows[:, 0], rows[:, 1]
+
+
+def _runs_by_algorithm(run_dirs):
+    groups = defaultdict(list)
+    for run_dir in map(Path, run_dirs):
+        config = OmegaConf.load(run_dir / "config.yaml")
+        groups[config.algorithm].append((run_dir, config))
+    return groups
+
+
+def _cost_limit(config) -> float:
+    from torchrl_scvar.envs import env_info
+
+    return env_info(config.env).cost_limit if config.cost_limit is None else float(config.cost_limit)
+
+
+def plot_curves(run_dirs, out: Path) -> Path:
+    """Mean (and min-max band over seeds) of evaluation reward and cost per algorithm, the cost limit dashed."""
+    plt = _pyplot()
+    figure, axes = plt.subplots(1, 2, figsize=(11, 4))
+    limit = None
+    for algorithm, runs in sorted(_runs_by_algorithm(run_dirs).items()):
+        for axis, name in zip(axes, ("eval/episode_reward", "eval/episode_cost"), strict=True):
+            series = [read_scalar(run_dir, name) for run_dir, _ in runs]
+            series = [s for s in series if len(s[0])]
+            if not series:
+                continue
+            length = min(len(frames) for frames, _ in series)
+            frames = series[0][0][:length]
+            values = np.stack([v[:length] for _, v in series])
+            line = axis.plot(frames, values.mean(0), label=f"{algorithm} ({len(series)} seeds)")[0]
+            axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
+        limit = _cost_limit(runs[0][1])
+    axes[0].set(title="test episode reward", xlabel="frames")
+    axes[1].set(title="test episode cost", xlabel="frames")
+    if limit is not None:
+        axes[1].axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
+    for axis in axes:
+        axis.legend(fontsize=8)
+    path = out / "curves.png"
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def plot_training_cost_phases(run_dirs, out: Path) -> Path:
+    """Boxplots of the training episodes' cost in four equal phases of the run, per algorithm."""
+    plt = _pyplot()
+    groups = _runs_by_algorithm(run_dirs)
+    figure, axis = plt.subplots(figsize=(max(6, 2.2 * len(groups)), 4))
+    positions, data, labels = [], [], []
+    for group, (algorithm, runs) in enumerate(sorted(groups.items())):
+        pooled = [read_scalar(run_dir, "train/episode_cost") for run_dir, _ in runs]
+        frames = np.concatenate([f for f, _ in pooled]) if pooled else np.empty(0)
+        costs = np.concatenate([v for _, v in pooled]) if pooled else np.empty(0)
+        if not len(frames):
+            continue
+        edges = np.linspace(0, frames.max(), 5)
+        for phase in range(4):
+            inside = (frames > edges[phase]) & (frames <= edges[phase + 1])
+            data.append(costs[inside] if inside.any() else np.zeros(1))
+            positions.append(group * 5 + phase)
+            labels.append(f"{algorithm}\nQ{phase + 1}" if phase == 0 else f"Q{phase + 1}")
+    if data:
+        axis.boxplot(data, positions=positions, widths=0.7)
+        axis.set_xticks(positions, labels, fontsize=7)
+        axis.axhline(_cost_limit(next(iter(groups.values()))[0][1]), linestyle="--", color="black")
+    axis.set(title="training episode cost over four phases", ylabel="episode cost")
+    path = out / "training_cost_phases.png"
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
+    """The GMM critic's cost-return mixture at ``pairs`` state-action pairs along one deterministic episode of the
+    run's final policy: each weighted component, the mixture, SCVaR and the threshold d. None for runs without a
+    GMM critic or a checkpoint."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_scvar.envs import make_env
+    from torchrl_scvar.objectives import ALGORITHMS
+    from torchrl_scvar.risk import scvar
+    from torchrl_scvar.training.checkpoint import Checkpointer
+    from torchrl_scvar.training.sac import make_sac_agent
+
+    run_dir = Path(run_dir)
+    config = OmegaConf.load(run_dir / "config.yaml")
+    if ALGORITHMS[config.algorithm].cost_critic != "gmm" or Checkpointer(run_dir).latest() is None:
+        return None
+    env = make_env(config.env, seed=config.seed, num_envs=config.collector.num_envs)
+    loss, actor = make_sac_agent(config, env)
+    loss.load_state_dict(Checkpointer(run_dir).load()["loss"])
+    constraint = loss.constraint
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        episode = env.rollout(int(config.horizon or env.horizon), actor)
+        episode = episode[0] if episode.ndim > 1 else episode  # the first copy of a batched env
+        episode = episode[: int(episode["next", "done"][:, 0].float().argmax()) + 1]
+        chosen = episode[torch.linspace(0, len(episode) - 1, pairs).long()]
+        loc, scale, weight = constraint.cost_distribution(chosen)
+        level = getattr(constraint.risk, "alpha", None) or 1.0
+        risk = scvar(loc, scale, weight, level)
+    plt = _pyplot()
+    figure, axes = plt.subplots(1, pairs, figsize=(3.6 * pairs, 3.2), squeeze=False)
+    grid = np.linspace(
+        float((loc - 4 * scale).min()), float(max((loc + 4 * scale).max(), constraint.threshold * 1.2)), 400
+    )
+    for index, axis in enumerate(axes[0]):
+        total = np.zeros_like(grid)
+        for k in range(loc.shape[-1]):
+            mu, sigma, w = float(loc[index, k]), float(scale[index, k]), float(weight[index, k])
+            density = w * np.exp(-0.5 * ((grid - mu) / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
+            total += density
+            axis.plot(grid, density, linewidth=1, label=f"component {k} (w={w:.2f})")
+        axis.plot(grid, total, color="black", linewidth=1.5, label="mixture")
+        axis.axvline(float(risk[index]), color="red", label=f"SCVaR = {float(risk[index]):.3g}")
+        axis.axvline(constraint.threshold, color="gray", linestyle="--", label=f"d = {constraint.threshold:.3g}")
+        axis.set(title=f"state-action pair {index + 1} of the episode", xlabel="discounted cost return")
+        axis.legend(fontsize=6)
+    figure.suptitle(f"{config.algorithm} on {config.env}: predicted cost distributions")
+    path = out / f"cost_distributions_{run_dir.name}.png"
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
+
+
+def main(argv=None) -> list[Path]:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", nargs="+", type=Path)
+    parser.add_argument("--out", type=Path, default=Path("plots"))
+    parser.add_argument("--pairs", type=int, default=4, help="state-action pairs in the cost-distribution figures")
+    args = parser.parse_args(argv)
+    for run_dir in args.run_dirs:
+        if not (run_dir / "config.yaml").is_file():
+            parser.error(f"{run_dir} is not a run directory (no config.yaml)")
+    args.out.mkdir(parents=True, exist_ok=True)
+    paths = [plot_curves(args.run_dirs, args.out), plot_training_cost_phases(args.run_dirs, args.out)]
+    paths += [p for p in (plot_cost_distributions(run_dir, args.out, args.pairs) for run_dir in args.run_dirs) if p]
+    for path in paths:
+        print(path)
+    return paths
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Training recipes' machinery: configuration checks, factories, checkpoints, evaluation and the loops."""

@@ -1,0 +1,149 @@
+"""``make_*`` factories of the recipes: environments, collectors, replay buffer, agent, optimizer and logger.
+
+Each takes the recipe configuration (see ``recipes/config/``) and returns TorchRL objects.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import torch
+from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+
+from torchrl_scvar.envs import env_info, make_env
+from torchrl_scvar.risk import discounted_threshold
+
+__all__ = [
+    "cost_threshold",
+    "hidden_sizes",
+    "make_collector",
+    "make_env_factory",
+    "make_logger",
+    "make_replay_buffer",
+]
+
+
+def hidden_sizes(config: Mapping) -> tuple[int, ...]:
+    return (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
+
+
+def cost_threshold(config: Mapping) -> float:
+    """d: ``config.threshold`` if set, else Eq. 19 from the env's D and T (or ``cost_limit`` / ``horizon``)."""
+    if config["threshold"] is not None:
+        return float(config["threshold"])
+    info = env_info(config["env"])
+    cost_limit = info.cost_limit if config["cost_limit"] is None else config["cost_limit"]
+    horizon = info.horizon if config["horizon"] is None else config["horizon"]
+    return discounted_threshold(float(cost_limit), config["gamma"], int(horizon))
+
+
+def make_env_factory(config: Mapping, seed_offset: int = 0) -> Callable[[], EnvBase]:
+    """A picklable factory of the configured env (collector workers are spawned and call it themselves)."""
+    return functools.partial(
+        make_env,
+        config["env"],
+        seed=config["seed"] + seed_offset,
+        device=config["env_device"],
+        num_envs=config["collector"]["num_envs"],
+    )
+
+
+def make_collector(config: Mapping, policy, *, total_frames: int, init_random_frames: int = 0):
+    """The configured TorchRL collector over ``policy``.
+
+    ``collector.kind``: ``single`` (:class:`~torchrl.collectors.Collector`, in this process), ``multi_sync`` /
+    ``multi_async`` (:class:`~torchrl.collectors.MultiSyncCollector` / ``MultiAsyncCollector``, one process per
+    worker), ``distributed`` (:class:`~torchrl.collectors.distributed.DistributedCollector`, torch.distributed
+    with ``collector.backend`` gloo or nccl; launched here with ``collector.launcher``, ``mp`` on one machine or
+    ``submitit`` on a SLURM cluster) or ``ray`` (:class:`~torchrl.collectors.distributed.RayCollector`; a local
+    ``ray.init`` unless ``collector.ray_address`` names a cluster).
+
+    Weights: the learner calls ``collector.update_policy_weights_()`` after each batch of updates; the
+    single-process collector acts with the learner's module itself, the others receive a copy of its weights.
+    """
+    collector_config = config["collector"]
+    kind, workers = collector_config["kind"], collector_config["num_workers"]
+    common = dict(
+        frames_per_batch=collector_config["frames_per_batch"],
+        total_frames=total_frames,
+        init_random_frames=init_random_frames,
+    )
+    factory = make_env_factory(config)
+    if kind == "single":
+        collector = Collector(factory, policy, **common, device=config["device"])
+    elif kind in ("multi_sync", "multi_async"):
+        factories = [make_env_factory(config, seed_offset=i) for i in range(workers)]
+        cls = MultiSyncCollector if kind == "multi_sync" else MultiAsyncCollector
+        collector = cls(factories, policy, **common, device=config["device"])
+    elif kind == "distributed":
+        from torchrl.collectors.distributed import DistributedCollector
+
+        collector = DistributedCollector(
+            [make_env_factory(config, seed_offset=i) for i in range(workers)],
+            policy,
+            **common,
+            sync=True,
+            backend=collector_config["backend"],
+            launcher=collector_config["launcher"],
+            tcp_port=collector_config["tcp_port"],
+        )
+    else:
+        from torchrl.collectors.distributed import RayCollector
+
+        address = collector_config["ray_address"]
+        collector = RayCollector(
+            [make_env_factory(config, seed_offset=i) for i in range(workers)],
+            policy,
+            **common,
+            sync=True,
+            ray_init_config={"address": address}
+            if address
+            else {"num_cpus": max(workers, 1) + 1, "include_dashboard": False},
+        )
+    if kind in ("single", "multi_sync", "multi_async"):
+        collector.set_seed(config["seed"])
+    return collector
+
+
+def make_replay_buffer(config: Mapping, run_dir: str | os.PathLike) -> TensorDictReplayBuffer:
+    """A :class:`~torchrl.data.TensorDictReplayBuffer` on :class:`~torchrl.data.LazyTensorStorage` (in memory) or,
+    with ``replay_buffer.storage=memmap``, :class:`~torchrl.data.LazyMemmapStorage` under the run directory."""
+    buffer_config = config["replay_buffer"]
+    size = buffer_config["size"]
+    if buffer_config["storage"] == "memmap":
+        storage = LazyMemmapStorage(size, scratch_dir=Path(run_dir) / "replay_buffer_storage")
+    else:
+        storage = LazyTensorStorage(size, device=config["buffer_device"])
+    return TensorDictReplayBuffer(storage=storage, batch_size=config["optim"]["batch_size"])
+
+
+def make_logger(config: Mapping, run_dir: str | os.PathLike):
+    """A TorchRL logger writing under ``run_dir/logs``: CSV (default, no account needed), TensorBoard, or wandb
+    (``logger.wandb_mode`` offline by default: there may be no network; ``online`` to sync)."""
+    from torchrl.record.loggers import CSVLogger, TensorboardLogger
+
+    backend, log_dir = config["logger"]["backend"], str(Path(run_dir) / "logs")
+    if backend == "csv":
+        return CSVLogger(exp_name="train", log_dir=log_dir)
+    if backend == "tensorboard":
+        return TensorboardLogger(exp_name="train", log_dir=log_dir)
+    from torchrl.record.loggers import WandbLogger
+
+    os.makedirs(log_dir, exist_ok=True)
+    return WandbLogger(
+        exp_name=Path(run_dir).name,
+        offline=config["logger"]["wandb_mode"] != "online",
+        save_dir=log_dir,
+        project=config["logger"]["project"],
+    )
+
+
+def select_device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device={name!r} but CUDA is not available here; use device=cpu.")
+    return torch.device(name)
