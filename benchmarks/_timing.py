@@ -49,11 +49,11 @@ def make_sac_update(
     from torchrl.data import Bounded
     from torchrl.objectives import SoftUpdate
 
-    from torchrl_scvar.modules import make_qvalue, make_sac_actor
+    from torchrl_scvar.modules import make_actor, make_qvalue
     from torchrl_scvar.objectives import ALGORITHMS, make_safe_sac_loss
 
     spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
-    actor = make_sac_actor(observation_dim, spec, hidden, risk_level_head=ALGORITHMS[algorithm].adaptive_risk_level)
+    actor = make_actor(observation_dim, spec, hidden, risk_level_head=ALGORITHMS[algorithm].adaptive_risk_level)
     loss = make_safe_sac_loss(
         algorithm,
         actor,

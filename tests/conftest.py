@@ -1,5 +1,6 @@
 import pytest
 import torch
+from hypothesis import settings
 
 
 def pytest_addoption(parser):
@@ -18,3 +19,9 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
+
+
+# Property tests run the same examples on every run (CI must not flake); `--hypothesis-profile=explore` draws new ones.
+settings.register_profile("default", derandomize=True, deadline=None)
+settings.register_profile("explore", derandomize=False, deadline=None, max_examples=1000)
+settings.load_profile("default")

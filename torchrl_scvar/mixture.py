@@ -334,7 +334,7 @@ def _solve_quantile(prob: Tensor, loc: Tensor, scale: Tensor, weight: Tensor, ma
         if not bool(solving.any()):
             break
         standardized = (root.unsqueeze(-1) - loc) / scale
-        error = (weight * torch.special.ndtr(standardized)).sum(-1) - prob
+        error = _cdf_minus(prob, standardized, weight)
         density = (weight * _normal_pdf(standardized) / scale).sum(-1)
         low = torch.where(error < 0, root, low)
         high = torch.where(error > 0, root, high)
@@ -348,10 +348,19 @@ def _solve_quantile(prob: Tensor, loc: Tensor, scale: Tensor, weight: Tensor, ma
         )
         candidate = torch.where(use_newton, newton, 0.5 * (low + high))
         step_before_last = torch.where(solving, root - candidate, step_before_last)
-        converged = (error.abs() <= 1e-14) | (high - low <= 1e-13 * (1 + root.abs())) | (candidate == root)
+        converged = (error == 0) | (high - low <= 1e-13 * (1 + root.abs())) | (candidate == root)
         solving = solving & ~converged
         root = torch.where(solving, candidate, root)
     return torch.where(high > low, root, low)
+
+
+def _cdf_minus(prob: Tensor, standardized: Tensor, weight: Tensor) -> Tensor:
+    """``F(x) - prob`` without cancellation: components above x contribute ``w (1 - Q(z))``, so the O(1) part is
+    ``sum of their weights - prob`` (exact when it vanishes) and the rest are small tails, each accurate. Between
+    two far-apart components F is flat to 1e-16, and only this form finds where it crosses the level there."""
+    above = standardized > 0
+    tails = torch.where(above, -torch.special.ndtr(-standardized), torch.special.ndtr(standardized))
+    return ((weight * above).sum(-1) - prob) + (weight * tails).sum(-1)
 
 
 def _upper_partial_expectation(point: Tensor, loc: Tensor, scale: Tensor, weight: Tensor) -> Tensor:

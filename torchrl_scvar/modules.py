@@ -23,9 +23,10 @@ __all__ = [
     "COST_CRITIC_KINDS",
     "GMMHead",
     "StackedCritic",
+    "make_actor",
     "make_cost_critic",
     "make_qvalue",
-    "make_sac_actor",
+    "make_value",
 ]
 
 COST_CRITIC_KINDS = ("scalar", "gaussian", "ensemble", "gmm")
@@ -111,16 +112,18 @@ class StackedCritic(nn.Module):
         return self.mean(*inputs), nn.functional.softplus(self.variance(*inputs))
 
 
-def make_sac_actor(
+def make_actor(
     observation_dim: int,
     action_spec: TensorSpec,
     hidden: Sequence[int] = (256, 256),
     *,
     risk_level_head: bool = False,
+    return_log_prob: bool = False,
     observation_key: NestedKey = "observation",
 ) -> ProbabilisticActor:
-    """SAC's tanh-Gaussian actor. With ``risk_level_head`` the network also outputs ``"risk_level"``, a
-    state-dependent tail level alpha(s) in (0, 1) (sigmoid), for the adaptive-alpha variant (paper E.6)."""
+    """The tanh-Gaussian actor of SAC and PPO (PPO's collector records the log-probability: ``return_log_prob``).
+    With ``risk_level_head`` the network also outputs ``"risk_level"``, a state-dependent tail level alpha(s) in
+    (0, 1) (sigmoid), for the adaptive-alpha variant (paper E.6)."""
     action_dim = action_spec.shape[-1]
     out_features = 2 * action_dim + int(risk_level_head)
     trunk = _Trunk(observation_dim, hidden, out_features)
@@ -132,7 +135,7 @@ def make_sac_actor(
         spec=action_spec,
         distribution_class=TanhNormal,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-        return_log_prob=False,
+        return_log_prob=return_log_prob,
     )
 
 
@@ -154,6 +157,11 @@ class _ActorHead(nn.Module):
 def make_qvalue(observation_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:
     """SAC's Q(s, a) network, writing ``"state_action_value"``."""
     return ValueOperator(_Trunk(observation_dim + action_dim, hidden, 1), in_keys=["observation", "action"])
+
+
+def make_value(observation_dim: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:
+    """PPO's V(s) network, writing ``"state_value"``."""
+    return ValueOperator(_Trunk(observation_dim, hidden, 1), in_keys=["observation"])
 
 
 def make_cost_critic(

@@ -128,7 +128,7 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
         return None
     env = make_env(config.env, seed=config.seed, num_envs=config.collector.num_envs)
     loss, actor = make_sac_agent(config, env)
-    loss.load_state_dict(Checkpointer(run_dir).load()["loss"])
+    loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
     constraint = loss.constraint
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         episode = env.rollout(int(config.horizon or env.horizon), actor)

@@ -1,49 +1,17 @@
 # GMM-SSAC and its baselines. Defaults: the paper's Table 1 on HopperVelocity.
 # Override on the command line, e.g.  python recipes/sac_scvar.py algorithm=wcsac env=SafetyCarGoal1 loss.alpha=0.5 seed=3
 defaults:
+  - base
   - _self_
-  - override hydra/hydra_logging: disabled
-  - override hydra/job_logging: disabled
 
 algorithm: gmm_ssac        # sac, sac_lag, wcsac, cal, gmm_ssac, gmm_sac_lag, gmm_cal, gmm_mc_cvar, gmm_mixture_cvar, gmm_max_cvar, gmm_adaptive_alpha
-env: HopperVelocity        # HopperVelocity, AntVelocity, SafetyCarGoal1, SafetyCarButton1, SafetyCarCircle1, RiskToy
-seed: 0
-device: cpu                # learner device
-env_device: cpu
 buffer_device: cpu
-gamma: 0.99
-cost_limit: null           # D; null: the env's
-horizon: null              # T; null: the env's
-threshold: null            # d; null: Eq. 19 from D, T and gamma
-run_dir: null              # null: runs/<algorithm>-<env>-s<seed>-<time>
-resume: null               # a run directory to continue
-progress_bar: true
-
-network:
-  hidden_size: 256
-  hidden_layers: 2
 
 loss:
-  alpha: null              # risk level (tail probability); null: the preset's (0.5 for CVaR-type presets)
-  num_components: 4        # K
-  blend: 0.6               # beta
-  num_samples: 500         # M
-  regression: parameters   # parameters (the paper) or moments (ERRATA 6)
-  weight_floor: 0.0        # SCVaR leaves out components lighter than this (ERRATA 4; 0 = the paper)
-  loc_range: null          # [low, high] the GMM head spreads its initial locations over; null: [0, the env's largest discounted cost return]
   entropy_init: 1.0
 
 collector:
-  kind: single             # single, multi_sync, multi_async, distributed, ray
-  num_workers: 2           # processes for multi_*, distributed and ray
-  num_envs: 1              # batched copies in each env (RiskToy only)
-  frames_per_batch: 1000
-  total_frames: 1000000
   init_random_frames: 5000 # warm-up frames with uniform random actions (no updates)
-  backend: gloo            # distributed: gloo or nccl
-  launcher: mp             # distributed: mp (this machine) or submitit (SLURM)
-  tcp_port: 10003
-  ray_address: null        # ray: null = a local ray.init
 
 replay_buffer:
   size: 1000000
@@ -59,21 +27,3 @@ optim:
     cost_critic: 1.0e-3
     alpha: 3.0e-4
     lagrange: 5.0e-3
-
-eval:
-  interval_frames: 10000
-  episodes: 5
-
-checkpoint:
-  interval_frames: 50000
-  keep: 2
-
-logger:
-  backend: csv             # csv, tensorboard, wandb
-  wandb_mode: offline      # offline (no network needed) or online
-  project: torchrl-scvar
-
-hydra:
-  run:
-    dir: .
-  output_subdir: null

@@ -4,7 +4,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
-from torchrl_scvar.modules import make_qvalue, make_sac_actor
+from torchrl_scvar.modules import make_actor, make_qvalue
 from torchrl_scvar.objectives import make_safe_sac_loss
 
 OBSERVATION_DIM, ACTION_DIM, BATCH = 5, 2, 32
@@ -32,7 +32,7 @@ def make_batch(batch=BATCH, cost_scale=1.0, terminated=None, seed=0):
 
 def make_networks(hidden=(16, 16), risk_level_head=False, seed=0):
     torch.manual_seed(seed)
-    actor = make_sac_actor(OBSERVATION_DIM, ACTION_SPEC, hidden, risk_level_head=risk_level_head)
+    actor = make_actor(OBSERVATION_DIM, ACTION_SPEC, hidden, risk_level_head=risk_level_head)
     qvalue = make_qvalue(OBSERVATION_DIM, ACTION_DIM, hidden)
     return actor, qvalue
 

@@ -9,7 +9,7 @@ from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar import mixture_moments, wasserstein1_to_samples
-from torchrl_scvar.modules import make_qvalue, make_sac_actor
+from torchrl_scvar.modules import make_actor, make_qvalue
 from torchrl_scvar.objectives import make_safe_sac_loss
 
 GAMMA, BATCH, TRUE_MEAN = 0.8, 512, 0.8 / 0.36
@@ -20,7 +20,7 @@ def train_on_the_crash_chain(regression, blend, updates, seed):
     spec = Bounded(-torch.ones(1), torch.ones(1), (1,))
     loss = make_safe_sac_loss(
         "gmm_ssac",
-        make_sac_actor(1, spec, (8,)),
+        make_actor(1, spec, (8,)),
         make_qvalue(1, 1, (8,)),
         observation_dim=1,
         action_dim=1,

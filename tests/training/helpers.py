@@ -1,30 +1,40 @@
-"""Small RiskToy configurations of the SAC recipe for the tests."""
+"""Small RiskToy configurations of the recipes for the tests."""
 
 from pathlib import Path
 
-from omegaconf import OmegaConf
+from hydra import compose, initialize_config_dir
+from omegaconf import open_dict
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
-TOY = [
+COMMON = [
     "env=RiskToy",
     "collector.num_envs=8",
     "collector.frames_per_batch=64",
     "collector.total_frames=256",
-    "collector.init_random_frames=64",
     "network.hidden_size=32",
     "loss.num_samples=32",
-    "optim.batch_size=64",
-    "optim.utd_ratio=0.25",
-    "replay_buffer.size=2000",
     "eval.interval_frames=128",
     "eval.episodes=8",
     "checkpoint.interval_frames=128",
     "progress_bar=false",
 ]
+TOY = {
+    "sac_scvar": [
+        *COMMON,
+        "collector.init_random_frames=64",
+        "optim.batch_size=64",
+        "optim.utd_ratio=0.25",
+        "replay_buffer.size=2000",
+    ],
+    "ppo_scvar": [*COMMON, "optim.num_epochs=2", "optim.minibatch_size=32"],
+}
 
 
 def toy_config(run_dir, *overrides, recipe="sac_scvar"):
-    config = OmegaConf.load(RECIPES / "config" / f"{recipe}.yaml")
-    del config["hydra"], config["defaults"]
-    return OmegaConf.merge(config, OmegaConf.from_dotlist([*TOY, f"run_dir={run_dir}", *overrides]))
+    """The recipe's configuration as Hydra composes it, with the toy overrides."""
+    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base=None):
+        config = compose(config_name=recipe, overrides=[*TOY[recipe], f"run_dir={run_dir}", *overrides])
+    with open_dict(config):
+        config.pop("hydra", None)
+    return config

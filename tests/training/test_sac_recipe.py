@@ -18,8 +18,10 @@ from torchrl_scvar.training.sac import run
 @pytest.mark.parametrize("algorithm", sorted(ALGORITHMS))
 def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
     summary = run(toy_config(tmp_path / "run", f"algorithm={algorithm}"))
-    assert summary["frames"] == 256 and summary["updates"] > 0
+    assert summary["frames"] == 256
     assert 0 <= summary["violation_rate"] <= 1
+    _, updates = read_scalar(tmp_path / "run", "train/updates")
+    assert updates[-1] == 3 * 16  # three batches after the warm-up, a quarter update per frame
     frames, costs = read_scalar(tmp_path / "run", "eval/episode_cost")
     assert frames.tolist() == [128.0, 256.0] and np.isfinite(costs).all()
     if ALGORITHMS[algorithm].constrained:
@@ -77,7 +79,7 @@ def test_bad_configuration_fails_before_any_work(tmp_path, overrides, expected):
 
 
 def recipe_command(run_dir, *overrides):
-    return [sys.executable, str(RECIPES / "sac_scvar.py"), *TOY, f"run_dir={run_dir}", *overrides]
+    return [sys.executable, str(RECIPES / "sac_scvar.py"), *TOY["sac_scvar"], f"run_dir={run_dir}", *overrides]
 
 
 def test_kill_and_resume_reaches_the_frame_budget_exactly(tmp_path):

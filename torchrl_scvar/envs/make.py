@@ -13,6 +13,7 @@ from torchrl.envs import (
     DoubleToFloat,
     EnvBase,
     GymWrapper,
+    InitTracker,
     RewardSum,
     StepCounter,
     TransformedEnv,
@@ -170,7 +171,7 @@ def make_env(
 
     Every environment writes a float32 per-step cost at ``("next", "cost")`` with the reward's shape, truncates at
     its horizon T (time limits set ``truncated``, not ``terminated``), sums episode rewards and costs into
-    ``episode_reward`` and ``episode_cost``, and carries ``cost_limit`` (D) and ``horizon`` (T) as attributes.
+    ``episode_reward`` and ``episode_cost``, marks first steps at ``is_init``, and carries ``cost_limit`` (D) and ``horizon`` (T) as attributes.
 
     Args:
         name: ``HopperVelocity``, ``AntVelocity``, ``SafetyCarGoal1``, ``SafetyCarButton1``, ``SafetyCarCircle1``
@@ -184,6 +185,7 @@ def make_env(
     env = TransformedEnv(base)
     for transform in transforms:
         env.append_transform(transform)
+    env.append_transform(InitTracker())
     env.append_transform(RewardSum())
     env.append_transform(EpisodeCostSum())
     check_cost_spec(env)

@@ -9,7 +9,16 @@ from torchrl_scvar.objectives.cost_critics import (
     ScalarCostCritic,
 )
 from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
-from torchrl_scvar.objectives.presets import ALGORITHMS, Algorithm, make_constraint, make_risk, make_safe_sac_loss
+from torchrl_scvar.objectives.presets import (
+    ALGORITHMS,
+    PPO_ALGORITHMS,
+    Algorithm,
+    make_constraint,
+    make_risk,
+    make_safe_ppo_loss,
+    make_safe_sac_loss,
+)
+from torchrl_scvar.objectives.safe_ppo import SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 
 __all__ = [
@@ -22,10 +31,13 @@ __all__ = [
     "GMMCostCritic",
     "GaussianCostCritic",
     "LagrangeMultiplier",
+    "PPO_ALGORITHMS",
+    "SafePPOLoss",
     "SafeSACLoss",
     "ScalarCostCritic",
     "adopt_targets",
     "make_constraint",
     "make_risk",
+    "make_safe_ppo_loss",
     "make_safe_sac_loss",
 ]

@@ -189,11 +189,13 @@ class CostConstraint(LossModule):
         return self._critic_output(tensordict, self.cost_critic_network_params)
 
     def cost_critic_loss(self, tensordict: TensorDictBase, prediction: TensorDictBase | None = None) -> Tensor:
-        """Per-sample loss of the cost critic ``[*batch]``; needs the next action at ``("next", action)``.
+        """Per-sample loss of the cost critic ``[*batch]``; an (s, a) critic needs the next action at
+        ``("next", action)``, a state critic (PPO) only the next state.
         ``prediction``: the output of :meth:`predict` on the same batch, if already computed."""
         keys = self.tensor_keys
         next_tensordict = tensordict.get("next")
-        if keys.action not in next_tensordict.keys(include_nested=True):
+        reads_action = keys.action in self.cost_critic_network.in_keys
+        if reads_action and keys.action not in next_tensordict.keys(include_nested=True):
             raise KeyError(
                 f"CostConstraint needs the next action at ('next', {keys.action!r}), drawn from the current policy "
                 "(a' ~ pi(s')), to bootstrap the cost critic."

@@ -16,6 +16,10 @@ gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
 ================== ============ ================================ ==================================================
+
+PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
+``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR) and ``gmm_sppo`` (GMM critic,
+SCVaR). The paper's other PPO baselines (CPPO, CVaR-CPO, SDAC, SDPO, SRCPO) are not implemented.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
 from torchrl_scvar.mixture import DEFAULT_MIN_SCALE
@@ -38,6 +43,7 @@ from torchrl_scvar.objectives.cost_critics import (
     ScalarCostCritic,
 )
 from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
+from torchrl_scvar.objectives.safe_ppo import SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 from torchrl_scvar.risk import (
     Expectation,
@@ -50,7 +56,15 @@ from torchrl_scvar.risk import (
     UpperConfidenceBound,
 )
 
-__all__ = ["ALGORITHMS", "Algorithm", "make_constraint", "make_risk", "make_safe_sac_loss"]
+__all__ = [
+    "ALGORITHMS",
+    "PPO_ALGORITHMS",
+    "Algorithm",
+    "make_constraint",
+    "make_risk",
+    "make_safe_ppo_loss",
+    "make_safe_sac_loss",
+]
 
 RISKS = ("expectation", "gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "ucb", "max_scvar_mixture_cvar")
 
@@ -116,10 +130,21 @@ ALGORITHMS: dict[str, Algorithm] = {
 }
 
 
+PPO_ALGORITHMS: dict[str, Algorithm] = {
+    "ppo": Algorithm("PPO without a cost term"),
+    "ppo_lag": Algorithm("PPO-Lag: scalar cost value, GAE on the cost, Lagrange multiplier", "scalar", "expectation"),
+    "cvar_ppo": Algorithm(
+        "CVaR-PPO: Gaussian cost critic (mean and variance), Gaussian CVaR", "gaussian", "gaussian_cvar", alpha=0.5
+    ),
+    "gmm_sppo": Algorithm("GMM-SPPO: GMM safety critic over states, SCVaR (App. E.7)", "gmm", "scvar", alpha=0.5),
+}
+
+
 def check_algorithm(name: str) -> Algorithm:
-    if name not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {name!r}; known: {sorted(ALGORITHMS)}.")
-    return ALGORITHMS[name]
+    known = {**ALGORITHMS, **PPO_ALGORITHMS}
+    if name not in known:
+        raise ValueError(f"unknown algorithm {name!r}; known: {sorted(known)}.")
+    return known[name]
 
 
 def make_risk(
@@ -257,7 +282,7 @@ def make_safe_sac_loss(
 
     Args:
         algorithm: a preset name, e.g. ``"gmm_ssac"``, ``"sac"``, ``"sac_lag"``, ``"wcsac"``, ``"cal"``.
-        actor_network, qvalue_network: SAC's networks (:func:`~torchrl_scvar.modules.make_sac_actor`,
+        actor_network, qvalue_network: SAC's networks (:func:`~torchrl_scvar.modules.make_actor`,
             :func:`~torchrl_scvar.modules.make_qvalue`; the adaptive-alpha preset needs the actor's risk-level head).
         observation_dim, action_dim: sizes of the (s, a) cost critic's inputs.
         threshold: the per-step threshold d (Eq. 19).
@@ -268,4 +293,39 @@ def make_safe_sac_loss(
     constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, **constraint_kwargs)
     loss = SafeSACLoss(actor_network, qvalue_network, constraint, **(sac_kwargs or {}))
     loss.make_value_estimator(gamma=gamma)
+    return loss
+
+
+def make_safe_ppo_loss(
+    algorithm: str,
+    actor_network: ProbabilisticTensorDictSequential,
+    value_network: TensorDictModule,
+    *,
+    observation_dim: int,
+    threshold: float = 0.0,
+    gamma: float = 0.99,
+    gae_lambda: float = 0.95,
+    dual_signal: str = "states",
+    cost_limit: float | None = None,
+    ppo_kwargs: dict | None = None,
+    **constraint_kwargs,
+) -> SafePPOLoss:
+    """The :class:`SafePPOLoss` of a PPO preset (``ppo``, ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``), its value
+    estimator GAE(gamma, gae_lambda); the cost critic is over states. See :func:`make_constraint` for
+    ``constraint_kwargs``."""
+    if algorithm not in PPO_ALGORITHMS:
+        raise ValueError(f"unknown PPO algorithm {algorithm!r}; known: {sorted(PPO_ALGORITHMS)}.")
+    constraint = make_constraint(
+        algorithm, observation_dim, threshold, gamma=gamma, in_keys=("observation",), **constraint_kwargs
+    )
+    loss = SafePPOLoss(
+        actor_network,
+        value_network,
+        constraint,
+        dual_signal=dual_signal,
+        cost_limit=cost_limit,
+        gae_lambda=gae_lambda,
+        **(ppo_kwargs or {}),
+    )
+    loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=gae_lambda)
     return loss

@@ -59,7 +59,7 @@ class SafeSACLoss(SACLoss):
                 raise ValueError(
                     f"an adaptive risk level is read at {constraint.tensor_keys.risk_level!r}, which the actor "
                     f"does not write (its outputs: {actor_keys}); build it with "
-                    "make_sac_actor(..., risk_level_head=True)."
+                    "make_actor(..., risk_level_head=True)."
                 )
             adopt_targets(self, constraint)
 

@@ -20,6 +20,7 @@ from torchrl_scvar.envs import env_info, make_env
 
 __all__ = [
     "ProgressBar",
+    "launch",
     "episode_statistics",
     "evaluate",
     "log_scalars",
@@ -54,6 +55,22 @@ def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[Dict
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(config, run_dir / CONFIG_FILE)
     return config, run_dir, False
+
+
+def launch(run, config: DictConfig) -> None:
+    """What a recipe's ``main`` does: :func:`run` the configuration with the command-line overrides; a bad
+    configuration exits with its message (no traceback), a finished run prints its summary."""
+    import sys
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from torchrl_scvar.training.config import ConfigError
+
+    try:
+        summary = run(config, HydraConfig.get().overrides.task)
+    except ConfigError as error:
+        sys.exit(str(error))
+    print(" ".join(f"{key}={value:.4g}" for key, value in summary.items()))
 
 
 def seed_everything(seed: int) -> None:

@@ -2,41 +2,23 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar.envs import env_info, make_env
-from torchrl_scvar.modules import make_qvalue, make_sac_actor
+from torchrl_scvar.modules import make_actor, make_qvalue
 from torchrl_scvar.objectives import ALGORITHMS, SafeSACLoss, make_safe_sac_loss
-from torchrl_scvar.training.checkpoint import Checkpointer, restore_rng_state, rng_state
-from torchrl_scvar.training.common import (
-    ProgressBar,
-    close_quietly,
-    episode_statistics,
-    evaluate,
-    log_scalars,
-    prepare_run,
-    seed_everything,
-    terminate_gracefully,
-    trim_logs,
-)
+from torchrl_scvar.training.common import prepare_run, seed_everything
 from torchrl_scvar.training.config import Number, validate_config
-from torchrl_scvar.training.factories import (
-    cost_threshold,
-    hidden_sizes,
-    make_collector,
-    make_logger,
-    make_replay_buffer,
-    select_device,
-)
+from torchrl_scvar.training.factories import cost_threshold, hidden_sizes, make_replay_buffer, select_device
+from torchrl_scvar.training.loop import run_training
 from torchrl_scvar.utils import configure_cpu_allocator
 
-__all__ = ["SAC_NUMBERS", "make_sac_agent", "make_sac_optimizer", "run", "train"]
+__all__ = ["SAC_NUMBERS", "SACAgent", "make_sac_agent", "make_sac_optimizer", "run"]
 
 SAC_NUMBERS = {
     "collector.init_random_frames": Number(0, integer=True),
@@ -53,7 +35,7 @@ def make_sac_agent(config: Mapping, env) -> tuple[SafeSACLoss, torch.nn.Module]:
     action_spec = env.action_spec_unbatched
     hidden = hidden_sizes(config)
     algorithm = ALGORITHMS[config["algorithm"]]
-    actor = make_sac_actor(observation_dim, action_spec, hidden, risk_level_head=algorithm.adaptive_risk_level)
+    actor = make_actor(observation_dim, action_spec, hidden, risk_level_head=algorithm.adaptive_risk_level)
     loss_config = config["loss"]
     loss = make_safe_sac_loss(
         config["algorithm"],
@@ -94,103 +76,44 @@ def make_sac_optimizer(config: Mapping, loss: SafeSACLoss) -> torch.optim.Adam:
     return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups if params])
 
 
-def train(config: DictConfig, run_dir: Path, resumed: bool) -> dict[str, float]:
-    """Run (or continue) one training run; returns the last evaluation and the counters."""
-    validate_config(config, ALGORITHMS, SAC_NUMBERS)
-    configure_cpu_allocator()
-    device = select_device(config.device)
-    seed_everything(config.seed)
-    info = env_info(config.env)
-    cost_limit = info.cost_limit if config.cost_limit is None else float(config.cost_limit)
-    probe = make_env(config.env, num_envs=config.collector.num_envs)
-    loss, actor = make_sac_agent(config, probe)
-    probe.close()
-    loss = loss.to(device)
-    optimizer = make_sac_optimizer(config, loss)
-    updater = SoftUpdate(loss, tau=config.optim.target_update_tau)
-    buffer = make_replay_buffer(config, run_dir)
-    checkpointer = Checkpointer(run_dir, keep=config.checkpoint.keep)
-    counters = {
-        "frames": 0,
-        "updates": 0,
-        "next_eval": config.eval.interval_frames,
-        "next_checkpoint": config.checkpoint.interval_frames,
-    }
-    if resumed and checkpointer.latest() is not None:
-        state = checkpointer.load(buffer)
-        loss.load_state_dict(state["loss"])
-        optimizer.load_state_dict(state["optimizer"])
-        restore_rng_state(state["rng"])
-        counters = state["counters"]
-        trim_logs(run_dir, counters["frames"])
-    logger = make_logger(config, run_dir)
-    total = config.collector.total_frames
-    warmup = max(0, config.collector.init_random_frames - counters["frames"])
-    collector = make_collector(config, actor, total_frames=total - counters["frames"], init_random_frames=warmup)
-    progress = ProgressBar(total, counters["frames"], config.progress_bar)
-    evaluation: dict[str, float] = {}
+class SACAgent:
+    """The SAC-family learner: a replay buffer and ``optim.utd_ratio`` updates per collected frame (after the
+    warm-up), each a step of every ``loss_*`` term of the preset's :class:`~torchrl_scvar.objectives.SafeSACLoss`
+    followed by a soft update of every target."""
 
-    def save() -> None:
-        state = {
-            "loss": loss.state_dict(),
-            "optimizer": optimizer.state_dict(),
-            "rng": rng_state(),
-            "counters": dict(counters),
-            "config": OmegaConf.to_container(config),
-        }
-        checkpointer.save(state, counters["frames"], buffer)
+    def __init__(self, config: DictConfig, run_dir: Path) -> None:
+        self.device = select_device(config.device)
+        probe = make_env(config.env, num_envs=config.collector.num_envs)
+        self.loss, self.actor = make_sac_agent(config, probe)
+        probe.close()
+        self.loss = self.loss.to(self.device)
+        self.optimizer = make_sac_optimizer(config, self.loss)
+        self.updater = SoftUpdate(self.loss, tau=config.optim.target_update_tau)
+        self.replay_buffer = make_replay_buffer(config, run_dir)
+        self.init_random_frames = config.collector.init_random_frames
+        self.utd_ratio = config.optim.utd_ratio
+        self.updates = 0
 
-    start = time.perf_counter()
-    interrupted = False
-    try:
-        with terminate_gracefully():
-            for data in collector:
-                batch_frames = data.numel()
-                counters["frames"] += batch_frames
-                buffer.extend(data.reshape(-1))
-                out = None
-                if counters["frames"] > config.collector.init_random_frames:
-                    for _ in range(max(1, round(config.optim.utd_ratio * batch_frames))):
-                        out = loss(buffer.sample().to(device))
-                        optimizer.zero_grad(set_to_none=True)
-                        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
-                        optimizer.step()
-                        updater.step()
-                        counters["updates"] += 1
-                    collector.update_policy_weights_()
-                frames = counters["frames"]
-                statistics = episode_statistics(data, cost_limit)
-                log_scalars(logger, "train", statistics, frames)
-                log_scalars(
-                    logger,
-                    "train",
-                    {"fps": frames / (time.perf_counter() - start), "updates": counters["updates"]},
-                    frames,
-                )
-                if out is not None:
-                    log_scalars(logger, "loss", out.detach(), frames)
-                if frames >= counters["next_eval"]:
-                    evaluation = evaluate(config, actor, config.eval.episodes, config.seed + 10_000 + frames)
-                    log_scalars(logger, "eval", evaluation, frames)
-                    counters["next_eval"] += config.eval.interval_frames
-                if frames >= counters["next_checkpoint"]:
-                    save()
-                    counters["next_checkpoint"] += config.checkpoint.interval_frames
-                progress.update(
-                    batch_frames,
-                    reward=statistics.get("episode_reward"),
-                    cost=statistics.get("episode_cost"),
-                    kappa=None if out is None or "kappa" not in out.keys() else out["kappa"].item(),
-                )
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        close_quietly(collector, progress)
-    save()
-    if not evaluation or interrupted:
-        evaluation = evaluate(config, actor, config.eval.episodes, config.seed + 10_000 + counters["frames"])
-        log_scalars(logger, "eval", evaluation, counters["frames"])
-    return {**evaluation, **{k: float(v) for k, v in counters.items()}, "interrupted": float(interrupted)}
+    def process(self, data, frames: int):
+        self.replay_buffer.extend(data.reshape(-1))
+        if frames <= self.init_random_frames:
+            return None
+        for _ in range(max(1, round(self.utd_ratio * data.numel()))):
+            out = self.loss(self.replay_buffer.sample().to(self.device))
+            self.optimizer.zero_grad(set_to_none=True)
+            sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+            self.optimizer.step()
+            self.updater.step()
+            self.updates += 1
+        return out
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = state["updates"]
 
 
 def run(config: DictConfig, overrides: Sequence[str] = ()) -> dict[str, float]:
@@ -199,4 +122,7 @@ def run(config: DictConfig, overrides: Sequence[str] = ()) -> dict[str, float]:
     if not config.resume:
         validate_config(config, ALGORITHMS, SAC_NUMBERS)
     config, run_dir, resumed = prepare_run(config, overrides)
-    return train(config, run_dir, resumed)
+    validate_config(config, ALGORITHMS, SAC_NUMBERS)
+    configure_cpu_allocator()
+    seed_everything(config.seed)
+    return run_training(config, run_dir, resumed, SACAgent(config, run_dir))

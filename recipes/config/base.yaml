@@ -1,0 +1,58 @@
+# Shared by the SAC and PPO recipes (sac_scvar.yaml, ppo_scvar.yaml).
+defaults:
+  - override hydra/hydra_logging: disabled
+  - override hydra/job_logging: disabled
+
+env: HopperVelocity        # HopperVelocity, AntVelocity, SafetyCarGoal1, SafetyCarButton1, SafetyCarCircle1, RiskToy
+seed: 0
+device: cpu                # learner device
+env_device: cpu
+gamma: 0.99
+cost_limit: null           # D; null: the env's
+horizon: null              # T; null: the env's
+threshold: null            # d; null: Eq. 19 from D, T and gamma
+run_dir: null              # null: runs/<algorithm>-<env>-s<seed>-<time>
+resume: null               # a run directory to continue
+progress_bar: true
+
+network:
+  hidden_size: 256
+  hidden_layers: 2
+
+loss:
+  alpha: null              # risk level (tail probability); null: the preset's (0.5 for CVaR-type presets)
+  num_components: 4        # K
+  blend: 0.6               # beta
+  num_samples: 500         # M
+  regression: parameters   # parameters (the paper) or moments (ERRATA 6)
+  weight_floor: 0.0        # SCVaR leaves out components lighter than this (ERRATA 4; 0 = the paper)
+  loc_range: null          # [low, high] the GMM head spreads its initial locations over; null: [0, the env's largest discounted cost return]
+
+collector:
+  kind: single             # single, multi_sync, multi_async, distributed, ray
+  num_workers: 2           # processes for multi_*, distributed and ray
+  num_envs: 1              # batched copies in each env (RiskToy only)
+  frames_per_batch: 1000
+  total_frames: 1000000
+  backend: gloo            # distributed: gloo or nccl
+  launcher: mp             # distributed: mp (this machine) or submitit (SLURM)
+  tcp_port: 10003
+  ray_address: null        # ray: null = a local ray.init
+
+eval:
+  interval_frames: 10000
+  episodes: 5
+
+checkpoint:
+  interval_frames: 50000
+  keep: 2
+
+logger:
+  backend: csv             # csv, tensorboard, wandb
+  wandb_mode: offline      # offline (no network needed) or online
+  project: torchrl-scvar
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null

@@ -1,0 +1,132 @@
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value.functional import generalized_advantage_estimate
+
+from torchrl_scvar.envs import make_env
+from torchrl_scvar.modules import make_actor, make_cost_critic, make_value
+from torchrl_scvar.objectives import PPO_ALGORITHMS, LagrangeMultiplier, SafePPOLoss, make_safe_ppo_loss
+
+PPO_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction")
+
+
+def collected_batch(actor, frames=64, seed=0):
+    collector = Collector(
+        lambda: make_env("RiskToy", num_envs=4, seed=seed), actor, frames_per_batch=frames, total_frames=frames
+    )
+    data = next(iter(collector))
+    collector.shutdown()
+    return data
+
+
+def make_loss(algorithm, seed=0, **kwargs):
+    torch.manual_seed(seed)
+    env = make_env("RiskToy")
+    actor = make_actor(11, env.action_spec_unbatched, (16,), return_log_prob=True)
+    kwargs = {"hidden": (16,), "num_samples": 32, "loc_range": (0.0, 1.3), "threshold": 0.95, **kwargs}
+    return make_safe_ppo_loss(algorithm, actor, make_value(11, (16,)), observation_dim=11, **kwargs)
+
+
+def reference_ppo(loss):
+    reference = ClipPPOLoss(loss.actor_network, loss.critic_network)
+    reference.load_state_dict(loss.state_dict(), strict=False)
+    reference.make_value_estimator(
+        gamma=0.99, lmbda=0.95, value_type=__import__("torchrl").objectives.ValueEstimators.GAE
+    )
+    return reference
+
+
+@pytest.mark.parametrize(
+    "algorithm, kappa_zero", [("ppo", False), ("gmm_sppo", True), ("ppo_lag", True), ("cvar_ppo", True)]
+)
+def test_without_the_cost_term_the_loss_equals_clip_ppo(algorithm, kappa_zero):
+    loss = make_loss(algorithm, **({"lagrange_init": 0.0, "fixed_lagrange": True} if kappa_zero else {}))
+    reference = reference_ppo(loss)
+    data = collected_batch(loss.actor_network)
+    ours = loss.compute_advantages(data.clone()).reshape(-1)
+    theirs = reference.value_estimator(
+        data.clone(),
+        params=reference.critic_network_params.detach(),
+        target_params=reference.target_critic_network_params,
+    ).reshape(-1)
+    torch.manual_seed(1)
+    out = loss(ours)
+    torch.manual_seed(1)
+    expected = reference(theirs)
+    for key in PPO_TERMS:
+        torch.testing.assert_close(out[key], expected[key], msg=key)
+
+
+def test_the_policy_sees_the_lagrangian_advantage():
+    loss = make_loss("gmm_sppo", lagrange_init=2.0, fixed_lagrange=True)
+    reference = reference_ppo(loss)
+    data = loss.compute_advantages(collected_batch(loss.actor_network)).reshape(-1)
+    penalised = data.clone()
+    penalised["advantage"] = (data["advantage"] - 2.0 * data["cost_advantage"]) / 3.0
+    torch.manual_seed(1)
+    out = loss(data)
+    torch.manual_seed(1)
+    torch.testing.assert_close(out["loss_objective"], reference(penalised)["loss_objective"])
+
+
+def test_cost_advantage_is_gae_over_the_cost_with_the_risk_value():
+    loss = make_loss("gmm_sppo")
+    data = loss.compute_advantages(collected_batch(loss.actor_network))
+    constraint = loss.constraint
+    with torch.no_grad():
+        risk = constraint.risk_of(data).unsqueeze(-1)
+        next_risk = constraint.risk_of(data["next"]).unsqueeze(-1)
+    expected, _ = generalized_advantage_estimate(
+        0.99,
+        0.95,
+        risk,
+        next_risk,
+        data["next", "cost"],
+        data["next", "done"],
+        data["next", "terminated"],
+        time_dim=data.ndim - 1,
+    )
+    torch.testing.assert_close(data["cost_advantage"], expected)
+
+
+@pytest.mark.parametrize("signal", ["states", "initial", "episode_cost"])
+def test_kappa_rises_above_the_limit_and_falls_below_it(signal):
+    for threshold, direction in ((0.0, +1), (1e6, -1)):
+        kwargs = {"threshold": threshold, "dual_signal": signal, "cost_limit": threshold}
+        loss = make_loss("gmm_sppo", **kwargs)
+        loss.constraint.lagrange = LagrangeMultiplier(0.05)
+        data = loss.compute_advantages(collected_batch(loss.actor_network, frames=128)).reshape(-1)
+        if signal == "episode_cost" and direction > 0:
+            data["next", "episode_cost"] = data["next", "episode_cost"] + 1.0  # every ending episode costs > 0
+        optimizer = torch.optim.Adam(loss.constraint.lagrange.parameters(), lr=0.1)
+        before = loss.constraint.lagrange().item()
+        for _ in range(20):
+            optimizer.zero_grad()
+            loss(data)["loss_lagrange"].backward()
+            optimizer.step()
+            assert loss.constraint.lagrange().item() >= 0
+        assert (loss.constraint.lagrange().item() - before) * direction > 0
+
+
+def test_bad_input_is_rejected():
+    env = make_env("RiskToy")
+    actor = make_actor(11, env.action_spec_unbatched, (8,), return_log_prob=True)
+    with pytest.raises(ValueError, match="dual_signal"):
+        make_safe_ppo_loss(
+            "gmm_sppo", actor, make_value(11, (8,)), observation_dim=11, dual_signal="final", hidden=(8,)
+        )
+    with pytest.raises(ValueError, match="needs the episodic cost_limit"):
+        SafePPOLoss(actor, make_value(11, (8,)), dual_signal="episode_cost")
+    with pytest.raises(ValueError, match="unknown PPO algorithm 'gmm_ssac'"):
+        make_safe_ppo_loss("gmm_ssac", actor, make_value(11, (8,)), observation_dim=11)
+    from torchrl_scvar import SCVaR
+    from torchrl_scvar.objectives import CostConstraint, GMMCostCritic
+
+    over_actions = CostConstraint(GMMCostCritic(make_cost_critic("gmm", 12, (8,))), SCVaR(0.5), 1.0)
+    with pytest.raises(ValueError, match="over states"):
+        SafePPOLoss(actor, make_value(11, (8,)), over_actions)
+    loss = make_loss("gmm_sppo")
+    with pytest.raises(KeyError, match="compute_advantages"):
+        loss(collected_batch(loss.actor_network).reshape(-1))
+    assert set(PPO_ALGORITHMS) == {"ppo", "ppo_lag", "cvar_ppo", "gmm_sppo"}

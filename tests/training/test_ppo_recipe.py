@@ -1,0 +1,40 @@
+import shutil
+
+import numpy as np
+import pytest
+
+from tests.training.helpers import toy_config
+from torchrl_scvar.objectives import PPO_ALGORITHMS
+from torchrl_scvar.plot import read_scalar
+from torchrl_scvar.training.config import ConfigError
+from torchrl_scvar.training.ppo import run
+
+
+@pytest.mark.parametrize("algorithm", sorted(PPO_ALGORITHMS))
+def test_every_ppo_preset_trains_on_the_toy_env_with_two_workers(algorithm, tmp_path):
+    summary = run(
+        toy_config(tmp_path / "run", f"algorithm={algorithm}", "collector.kind=multi_sync", recipe="ppo_scvar")
+    )
+    assert summary["frames"] == 256
+    _, updates = read_scalar(tmp_path / "run", "train/updates")
+    assert updates[-1] == 4 * 2 * 2  # 4 batches of 64 frames, 2 epochs of 2 minibatches of 32
+    if PPO_ALGORITHMS[algorithm].constrained:
+        _, kappa = read_scalar(tmp_path / "run", "loss/kappa")
+        assert (kappa >= 0).all()
+
+
+def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
+    run_dir = tmp_path / "run"
+    run(toy_config(run_dir, "algorithm=gmm_sppo", recipe="ppo_scvar"))
+    # As if the run had died after its checkpoint at 128 frames.
+    shutil.rmtree(run_dir / "checkpoints" / f"{256:012d}")
+    (run_dir / "checkpoints" / "latest").write_text(f"{128:012d}")
+    summary = run(toy_config(run_dir, f"resume={run_dir}", recipe="ppo_scvar"), [f"resume={run_dir}"])
+    assert summary["frames"] == 256
+    frames, updates = read_scalar(run_dir, "train/updates")
+    assert frames.tolist() == [64, 128, 192, 256] and np.all(np.diff(updates) == 4)
+
+
+def test_ppo_recipe_rejects_sac_presets(tmp_path):
+    with pytest.raises(ConfigError, match="algorithm='gmm_ssac' is not one of"):
+        run(toy_config(tmp_path / "run", "algorithm=gmm_ssac", recipe="ppo_scvar"))

@@ -1,0 +1,164 @@
+"""PPO with a risk constraint: GMM-SPPO (paper E.7: "PPO + GMM safety critic + SCVaR constraint; no change to PPO's
+clipped objective") and the PPO baselines on one code path.
+
+What is constrained. The safety critic predicts the cost-return distribution of each *state*, ``G_c(s)``. The
+risk value ``V_c(s) = Risk(G_c(s))`` (SCVaR for GMM-SPPO, the mean for PPO-Lag, the Gaussian CVaR for CVaR-PPO)
+serves as the value of a GAE over the per-step cost, giving a cost advantage ``A_c``. The policy maximises PPO's
+clipped surrogate of ``(A_r - kappa A_c) / (1 + kappa)`` (the Lagrangian advantage, rescaled as in OmniSafe so its
+size does not grow with kappa), and kappa >= 0 learns from ``kappa * (d - risk)``, where ``risk`` is, by
+``dual_signal``:
+
+- ``"states"`` (default): the mean risk of the batch's states, the per-step formulation Risk(s) <= d of the SAC
+  variants (Eq. 18-19);
+- ``"initial"``: the mean risk of the batch's first states (``is_init``), a constraint on the start-state
+  distribution only;
+- ``"episode_cost"``: the mean undiscounted cost of the episodes that end in the batch against D (OmniSafe's
+  PPO-Lag; it ignores the critic's risk).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value.functional import generalized_advantage_estimate
+
+from torchrl_scvar._validation import check_choice, validation
+from torchrl_scvar.objectives.constraint import CostConstraint, adopt_targets
+
+__all__ = ["DUAL_SIGNALS", "SafePPOLoss"]
+
+DUAL_SIGNALS = ("states", "initial", "episode_cost")
+
+
+class SafePPOLoss(ClipPPOLoss):
+    """TorchRL's :class:`~torchrl.objectives.ClipPPOLoss` on the penalised advantage of a :class:`CostConstraint`
+    over states (see the module docstring). Without a constraint it is exactly ``ClipPPOLoss``.
+
+    Call :meth:`compute_advantages` on each collected batch ``[*batch, time]`` before the epochs: it writes the
+    reward advantage (the loss's value estimator, GAE) and the cost advantage.
+
+    Args:
+        actor_network, critic_network: as for ``ClipPPOLoss`` (the actor's collector must record log-probabilities).
+        constraint: a cost critic over states (``in_keys=["observation"]``), a risk measure and a dual weight.
+
+    Keyword Args:
+        dual_signal: ``"states"``, ``"initial"`` or ``"episode_cost"``.
+        cost_limit: D, for ``dual_signal="episode_cost"``.
+        gae_lambda: lambda of the cost GAE.
+        **kwargs: ``ClipPPOLoss`` keyword arguments.
+    """
+
+    @dataclass
+    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
+        """``ClipPPOLoss``'s keys, and ``cost_advantage`` (written by :meth:`compute_advantages`), ``is_init`` (first
+        steps) and ``episode_cost`` (read under ``"next"``)."""
+
+        cost_advantage: NestedKey = "cost_advantage"
+        is_init: NestedKey = "is_init"
+        episode_cost: NestedKey = "episode_cost"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        critic_network: TensorDictModule,
+        constraint: CostConstraint | None = None,
+        *,
+        dual_signal: str = "states",
+        cost_limit: float | None = None,
+        gae_lambda: float = 0.95,
+        **kwargs,
+    ) -> None:
+        check_choice(dual_signal, "dual_signal", DUAL_SIGNALS)
+        if dual_signal == "episode_cost" and cost_limit is None:
+            raise ValueError("dual_signal='episode_cost' needs the episodic cost_limit D.")
+        if constraint is not None and not isinstance(constraint, CostConstraint):
+            raise ValueError(f"constraint must be a CostConstraint; got {type(constraint).__name__}.")
+        if constraint is not None and constraint.tensor_keys.action in constraint.cost_critic_network.in_keys:
+            raise ValueError("SafePPOLoss's cost critic is over states: build it with in_keys=['observation'].")
+        super().__init__(actor_network, critic_network, **kwargs)
+        self.constraint, self.dual_signal, self.cost_limit, self.gae_lambda = (
+            constraint,
+            dual_signal,
+            cost_limit,
+            gae_lambda,
+        )
+        if constraint is not None:
+            adopt_targets(self, constraint)
+
+    @torch.no_grad()
+    def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Write ``advantage`` and ``value_target`` (PPO's GAE) and, with a constraint, ``cost_advantage`` (GAE over
+        the cost with the risk value) into ``tensordict`` ``[*batch, time]``; returns it."""
+        self.value_estimator(
+            tensordict,
+            params=self._cached_critic_network_params_detached,
+            target_params=self.target_critic_network_params,
+        )
+        if self.constraint is None:
+            return tensordict
+        constraint = self.constraint
+        with validation(False):
+            risk = constraint.risk_of(tensordict).unsqueeze(-1)
+            next_risk = constraint.risk_of(tensordict.get("next")).unsqueeze(-1)
+        keys = constraint.tensor_keys
+        advantage, _ = generalized_advantage_estimate(
+            constraint.gamma,
+            self.gae_lambda,
+            risk,
+            next_risk,
+            tensordict.get(("next", keys.cost)),
+            tensordict.get(("next", "done")),
+            tensordict.get(("next", keys.terminated)),
+            time_dim=tensordict.ndim - 1,
+        )
+        tensordict.set(self.tensor_keys.cost_advantage, advantage)
+        return tensordict
+
+    def _dual_risk(self, tensordict: TensorDictBase, risk: Tensor) -> Tensor | None:
+        if self.dual_signal == "states":
+            return risk
+        if self.dual_signal == "initial":
+            first = tensordict.get(self.tensor_keys.is_init).squeeze(-1)
+            return risk[first] if bool(first.any()) else None
+        done = tensordict.get(("next", "done")).squeeze(-1)
+        return tensordict.get(("next", self.tensor_keys.episode_cost)).squeeze(-1)[done] if bool(done.any()) else None
+
+    @validation(False)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.constraint is None:
+            return super().forward(tensordict)
+        constraint = self.constraint
+        if self.tensor_keys.cost_advantage not in tensordict.keys(include_nested=True):
+            raise KeyError("no cost advantage in the batch: call loss.compute_advantages(batch) before the epochs.")
+        kappa = constraint.lagrange().detach()
+        penalised = tensordict.clone(False)
+        advantage = tensordict.get(self.tensor_keys.advantage) - kappa * tensordict.get(self.tensor_keys.cost_advantage)
+        penalised.set(self.tensor_keys.advantage, advantage / (1 + kappa))
+        # PPO's own terms first, in ClipPPOLoss's order (and random draws): with kappa = 0 they equal ClipPPOLoss's.
+        out = super().forward(penalised)
+        prediction = constraint.predict(tensordict)
+        loss_cost_critic = constraint.cost_critic_loss(tensordict, prediction).mean()
+        with torch.no_grad():
+            mixture = constraint.cost_critic.mixture(prediction.detach())
+            risk = constraint.risk(*mixture)
+        dual_risk = self._dual_risk(tensordict, risk)
+        threshold = self.cost_limit if self.dual_signal == "episode_cost" else constraint.threshold
+        loss_lagrange = (
+            constraint.lagrange.loss(dual_risk, threshold) if dual_risk is not None else constraint.lagrange() * 0.0
+        )
+        out.update(
+            {
+                "loss_cost_critic": loss_cost_critic,
+                "loss_lagrange": loss_lagrange,
+                **constraint.diagnostics(mixture, risk),
+            }
+        )
+        return out

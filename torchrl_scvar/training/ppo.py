@@ -1,0 +1,139 @@
+"""The PPO-family learner behind ``recipes/ppo_scvar.py`` (GMM-SPPO, PPO-Lag, CVaR-PPO, PPO), on the loop the SAC
+recipe uses."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from torchrl.objectives import SoftUpdate
+
+from torchrl_scvar.envs import env_info, make_env
+from torchrl_scvar.modules import make_actor, make_value
+from torchrl_scvar.objectives import PPO_ALGORITHMS, SafePPOLoss, make_safe_ppo_loss
+from torchrl_scvar.training.common import prepare_run, seed_everything
+from torchrl_scvar.training.config import Number, validate_config
+from torchrl_scvar.training.factories import cost_threshold, hidden_sizes, select_device
+from torchrl_scvar.training.loop import run_training
+from torchrl_scvar.utils import configure_cpu_allocator
+
+__all__ = ["PPO_NUMBERS", "PPOAgent", "make_ppo_agent", "make_ppo_optimizer", "run"]
+
+PPO_NUMBERS = {
+    "loss.clip_epsilon": Number(0, 1, open_low=True),
+    "loss.gae_lambda": Number(0, 1),
+    "loss.entropy_coeff": Number(0),
+    "loss.critic_coeff": Number(0),
+    "optim.num_epochs": Number(1, integer=True),
+    "optim.minibatch_size": Number(1, integer=True),
+    "optim.max_grad_norm": Number(0, open_low=True),
+    "optim.target_update_tau": Number(0, 1, open_low=True),
+}
+
+
+def make_ppo_agent(config: Mapping, env) -> tuple[SafePPOLoss, torch.nn.Module]:
+    """The configured PPO preset's loss (with its networks) and the actor that collects data."""
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    hidden = hidden_sizes(config)
+    actor = make_actor(observation_dim, env.action_spec_unbatched, hidden, return_log_prob=True)
+    loss_config = config["loss"]
+    info = env_info(config["env"])
+    loss = make_safe_ppo_loss(
+        config["algorithm"],
+        actor,
+        make_value(observation_dim, hidden),
+        observation_dim=observation_dim,
+        threshold=cost_threshold(config),
+        gamma=config["gamma"],
+        gae_lambda=loss_config["gae_lambda"],
+        dual_signal=loss_config["dual_signal"],
+        cost_limit=info.cost_limit if config["cost_limit"] is None else float(config["cost_limit"]),
+        hidden=hidden,
+        alpha=loss_config["alpha"],
+        num_components=loss_config["num_components"],
+        regression=loss_config["regression"],
+        blend=loss_config["blend"],
+        num_samples=loss_config["num_samples"],
+        weight_floor=loss_config["weight_floor"],
+        loc_range=tuple(loss_config["loc_range"] or (0.0, info.max_cost_return(config["gamma"]))),
+        ppo_kwargs={
+            "clip_epsilon": loss_config["clip_epsilon"],
+            "entropy_coeff": loss_config["entropy_coeff"],
+            "critic_coeff": loss_config["critic_coeff"],
+            "loss_critic_type": "l2",
+        },
+    )
+    return loss, actor
+
+
+def make_ppo_optimizer(config: Mapping, loss: SafePPOLoss) -> torch.optim.Adam:
+    """One Adam over named groups at their own learning rates: ``actor``, ``critic`` (the reward value),
+    ``cost_critic`` and ``lagrange``."""
+    lr = config["optim"]["lr"]
+    groups = [
+        ("actor", list(loss.actor_network_params.values(True, True))),
+        ("critic", list(loss.critic_network_params.values(True, True))),
+    ]
+    if loss.constraint is not None:
+        groups += [
+            ("cost_critic", list(loss.constraint.cost_critic_network_params.values(True, True))),
+            ("lagrange", list(loss.constraint.lagrange.parameters())),
+        ]
+    return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups])
+
+
+class PPOAgent:
+    """On-policy learner: each collected batch gets its advantages (reward GAE and, with a constraint, cost GAE
+    over the risk value) and ``optim.num_epochs`` passes of shuffled minibatches; nothing is kept between
+    batches."""
+
+    init_random_frames = 0
+    replay_buffer = None
+
+    def __init__(self, config: DictConfig, run_dir: Path) -> None:
+        self.device = select_device(config.device)
+        probe = make_env(config.env, num_envs=config.collector.num_envs)
+        self.loss, self.actor = make_ppo_agent(config, probe)
+        probe.close()
+        self.loss = self.loss.to(self.device)
+        self.optimizer = make_ppo_optimizer(config, self.loss)
+        self.updater = SoftUpdate(self.loss, tau=config.optim.target_update_tau) if self.loss.constraint else None
+        self.num_epochs, self.minibatch_size = config.optim.num_epochs, config.optim.minibatch_size
+        self.max_grad_norm = config.optim.max_grad_norm
+        self.updates = 0
+
+    def process(self, data, frames: int):
+        data = self.loss.compute_advantages(data.to(self.device)).reshape(-1)
+        parameters = [p for group in self.optimizer.param_groups for p in group["params"]]
+        for _ in range(self.num_epochs):
+            for indices in torch.randperm(data.numel(), device=self.device).split(self.minibatch_size):
+                out = self.loss(data[indices])
+                self.optimizer.zero_grad(set_to_none=True)
+                sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+                torch.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
+                self.optimizer.step()
+                if self.updater is not None:
+                    self.updater.step()
+                self.updates += 1
+        return out
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = state["updates"]
+
+
+def run(config: DictConfig, overrides: Sequence[str] = ()) -> dict[str, float]:
+    """The PPO recipe's entry point (see :func:`torchrl_scvar.training.sac.run`)."""
+    if not config.resume:
+        validate_config(config, PPO_ALGORITHMS, PPO_NUMBERS)
+    config, run_dir, resumed = prepare_run(config, overrides)
+    validate_config(config, PPO_ALGORITHMS, PPO_NUMBERS)
+    configure_cpu_allocator()
+    seed_everything(config.seed)
+    return run_training(config, run_dir, resumed, PPOAgent(config, run_dir))
