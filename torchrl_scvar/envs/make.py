@@ -171,7 +171,8 @@ def make_env(
 
     Every environment writes a float32 per-step cost at ``("next", "cost")`` with the reward's shape, truncates at
     its horizon T (time limits set ``truncated``, not ``terminated``), sums episode rewards and costs into
-    ``episode_reward`` and ``episode_cost``, marks first steps at ``is_init``, and carries ``cost_limit`` (D) and ``horizon`` (T) as attributes.
+    ``episode_reward`` and ``episode_cost``, marks first steps at ``is_init``, and carries ``cost_limit`` (D) and
+    ``horizon`` (T) as attributes.
 
     Args:
         name: ``HopperVelocity``, ``AntVelocity``, ``SafetyCarGoal1``, ``SafetyCarButton1``, ``SafetyCarCircle1``
