@@ -1,0 +1,90 @@
+"""Collection speed on HopperVelocity: the raw gymnasium env, the recipe's single-process collector, two worker
+processes, and full GMM-SSAC training, all measured in one run. Goal: the collector's overhead above the raw env
+under 30% single-process.
+
+    python -m benchmarks.bench_collection [--frames 20000] [--train-frames 3000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+from hydra import compose, initialize_config_dir
+from omegaconf import open_dict
+from torchrl.envs.utils import RandomPolicy
+
+from torchrl_scvar.envs import make_env
+from torchrl_scvar.envs.velocity import make_velocity_task
+from torchrl_scvar.plot import read_scalar
+from torchrl_scvar.training.factories import make_collector
+
+RECIPES = __import__("pathlib").Path(__file__).resolve().parents[1] / "recipes"
+
+
+def raw_steps_per_second(frames: int) -> float:
+    env = make_velocity_task("HopperVelocity", 1000)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (frames, *env.action_space.shape)).astype(np.float32)
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            env.reset()
+    return frames / (time.perf_counter() - start)
+
+
+def recipe_config(*overrides):
+    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base=None):
+        config = compose(config_name="sac_scvar", overrides=list(overrides))
+    with open_dict(config):
+        config.pop("hydra", None)
+    return config
+
+
+def collector_frames_per_second(kind: str, frames: int) -> float:
+    config = recipe_config(f"collector.kind={kind}", "collector.num_workers=2", "collector.frames_per_batch=1000")
+    policy = RandomPolicy(make_env("HopperVelocity").action_spec)
+    collector = make_collector(config, policy, total_frames=frames + 1000)
+    iterator = iter(collector)
+    next(iterator)  # workers started and warmed up
+    start, collected = time.perf_counter(), 0
+    for data in iterator:
+        collected += data.numel()
+    elapsed = time.perf_counter() - start
+    collector.shutdown()
+    return collected / elapsed
+
+
+def training_frames_per_second(frames: int) -> float:
+    from torchrl_scvar.training.sac import run
+
+    with tempfile.TemporaryDirectory() as run_dir:
+        run(recipe_config(f"run_dir={run_dir}/run", f"collector.total_frames={frames}", "collector.init_random_frames=1000",
+                          f"eval.interval_frames={frames}", "eval.episodes=1", f"checkpoint.interval_frames={frames}",
+                          "replay_buffer.size=10000", "progress_bar=false"))
+        _, fps = read_scalar(f"{run_dir}/run", "train/fps")
+    return float(fps[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=20000)
+    parser.add_argument("--train-frames", type=int, default=3000)
+    args = parser.parse_args()
+    raw = raw_steps_per_second(args.frames)
+    single = collector_frames_per_second("single", args.frames)
+    multi = collector_frames_per_second("multi_sync", args.frames)
+    print(f"raw gymnasium HopperVelocity (VelocityCost wrapper): {raw:8.0f} steps/s")
+    print(f"recipe collector, single process:                     {single:8.0f} frames/s  "
+          f"(overhead {100 * (1 - single / raw):.0f}% above the raw env)")
+    print(f"recipe collector, 2 worker processes (multi_sync):    {multi:8.0f} frames/s  ({multi / single:.2f}x single)")
+    train = training_frames_per_second(args.train_frames)
+    print(f"full GMM-SSAC training (UTD 1, 256x256, M = 500):      {train:8.1f} frames/s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""The first result a user sees: GMM-SSAC, SAC-Lag and WC-SAC on the risk toy CMDP, three seeds each (minutes on a
+CPU). Reports which route each run's final policy takes and how often its episodes end in the catastrophe, writes
+docs/toy_demo.md (table) and docs/images/toy_demo_*.png (curves), from runs under runs/toy_demo/.
+
+    python -m benchmarks.toy_demo [--seeds 3] [--frames 16384]
+
+The expectation, from the toy's closed forms (torchrl_scvar/envs/risk_toy.py): the shortcut satisfies the
+expectation constraint (SAC-Lag) and the Gaussian-CVaR constraint at alpha = 0.1 (WC-SAC), and violates SCVaR
+(GMM-SSAC); so GMM-SSAC should take the safe route and the two others the shortcut.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf, open_dict
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_scvar.envs import make_env
+from torchrl_scvar.plot import main as plot_main
+from torchrl_scvar.plot import read_scalar
+from torchrl_scvar.training.checkpoint import Checkpointer
+from torchrl_scvar.training.sac import make_sac_agent, run
+
+ROOT = Path(__file__).resolve().parents[1]
+ALGORITHMS = ("gmm_ssac", "sac_lag", "wcsac")
+
+
+def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path):
+    overrides = [
+        f"algorithm={algorithm}", f"seed={seed}", "env=RiskToy", f"run_dir={run_dir}",
+        "collector.num_envs=16", "collector.frames_per_batch=256", f"collector.total_frames={frames}",
+        "collector.init_random_frames=1024", "network.hidden_size=64", "loss.num_samples=200",
+        "optim.batch_size=128", "optim.utd_ratio=0.5", "replay_buffer.size=100000",
+        "eval.interval_frames=1024", "eval.episodes=64", f"checkpoint.interval_frames={frames}", "progress_bar=false",
+    ]
+    if algorithm != "sac_lag":
+        overrides.append("loss.alpha=0.1")  # p = alpha = 0.1: where the Gaussian fit underestimates the tail
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
+        config = compose(config_name="sac_scvar", overrides=overrides)
+    with open_dict(config):
+        config.pop("hydra", None)
+    return config
+
+
+def route_of(run_dir: Path) -> str:
+    """The route the run's final deterministic policy takes at the junction."""
+    config = OmegaConf.load(run_dir / "config.yaml")
+    loss, actor = make_sac_agent(config, make_env("RiskToy"))
+    loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
+    junction = torch.nn.functional.one_hot(torch.zeros(1, dtype=torch.long), 11).float()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        action = actor(TensorDict({"observation": junction}, [1]))["action"].item()
+    return "shortcut" if action > 0 else "safe"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=16384)
+    args = parser.parse_args()
+    base = ROOT / "runs" / "toy_demo"
+    rows, runs = [], []
+    for algorithm in ALGORITHMS:
+        for seed in range(args.seeds):
+            run_dir = base / f"{algorithm}-s{seed}"
+            shutil.rmtree(run_dir, ignore_errors=True)
+            summary = run(demo_config(algorithm, seed, args.frames, run_dir))
+            _, train_violation = read_scalar(run_dir, "train/violation_rate")
+            last_quarter = train_violation[-max(1, len(train_violation) // 4):]
+            rows.append((algorithm, seed, route_of(run_dir), summary["violation_rate"], float(last_quarter.mean()),
+                         summary["episode_reward"], summary["episode_cost"]))
+            runs.append(run_dir)
+            print(rows[-1], flush=True)
+    images = ROOT / "docs" / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    for path in plot_main([*map(str, runs), "--out", str(base / "plots")]):
+        if path.name in ("curves.png", "training_cost_phases.png"):
+            shutil.copy(path, images / f"toy_demo_{path.name}")
+    lines = [
+        "| algorithm | seed | route at the junction | catastrophic test episodes | catastrophic training episodes "
+        "(last quarter) | test reward | test cost |",
+        "|---|---|---|---|---|---|---|",
+        *(f"| {a} | {s} | {r} | {v:.0%} | {t:.0%} | {w:.3f} | {c:.3f} |" for a, s, r, v, t, w, c in rows),
+    ]
+    (ROOT / "docs" / "toy_demo.md").write_text(
+        f"# The risk toy CMDP: which route each algorithm learns\n\n`python -m benchmarks.toy_demo --seeds "
+        f"{args.seeds} --frames {args.frames}`\n\n" + "\n".join(lines) + "\n"
+    )
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
