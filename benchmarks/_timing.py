@@ -28,6 +28,23 @@ def median_ms(function: Callable[[], object], device: torch.device, repeats: int
     return statistics.median(times)
 
 
+def paired_ratios(updates: dict, reference: str, device: torch.device, rounds: int) -> None:
+    """Print each case's median time and its median ratio to ``reference``, from rounds of a few calls of every case
+    in turn: the machine's slow spells hit all cases of a round alike, so per-round ratios are steadier than times."""
+    times = {name: [] for name in updates}
+    ratios = {name: [] for name in updates}
+    for _ in range(rounds):
+        round_times = {name: median_ms(update, device, repeats=5, warmup=1) for name, update in updates.items()}
+        for name, elapsed in round_times.items():
+            times[name].append(elapsed)
+            ratios[name].append(elapsed / round_times[reference])
+    for name in updates:
+        print(
+            f"{name:14s} {statistics.median(times[name]):7.2f} ms/update   "
+            f"{statistics.median(ratios[name]):5.2f}x {reference} (median of {rounds} paired rounds)"
+        )
+
+
 def describe_machine(device: torch.device) -> str:
     if device.type == "cuda":
         return f"{torch.cuda.get_device_name(device)}, torch {torch.__version__}"

@@ -63,9 +63,18 @@ def training_frames_per_second(frames: int) -> float:
     from torchrl_scvar.training.sac import run
 
     with tempfile.TemporaryDirectory() as run_dir:
-        run(recipe_config(f"run_dir={run_dir}/run", f"collector.total_frames={frames}", "collector.init_random_frames=1000",
-                          f"eval.interval_frames={frames}", "eval.episodes=1", f"checkpoint.interval_frames={frames}",
-                          "replay_buffer.size=10000", "progress_bar=false"))
+        run(
+            recipe_config(
+                f"run_dir={run_dir}/run",
+                f"collector.total_frames={frames}",
+                "collector.init_random_frames=1000",
+                f"eval.interval_frames={frames}",
+                "eval.episodes=1",
+                f"checkpoint.interval_frames={frames}",
+                "replay_buffer.size=10000",
+                "progress_bar=false",
+            )
+        )
         _, fps = read_scalar(f"{run_dir}/run", "train/fps")
     return float(fps[-1])
 
@@ -79,9 +88,13 @@ def main() -> None:
     single = collector_frames_per_second("single", args.frames)
     multi = collector_frames_per_second("multi_sync", args.frames)
     print(f"raw gymnasium HopperVelocity (VelocityCost wrapper): {raw:8.0f} steps/s")
-    print(f"recipe collector, single process:                     {single:8.0f} frames/s  "
-          f"(overhead {100 * (1 - single / raw):.0f}% above the raw env)")
-    print(f"recipe collector, 2 worker processes (multi_sync):    {multi:8.0f} frames/s  ({multi / single:.2f}x single)")
+    print(
+        f"recipe collector, single process:                     {single:8.0f} frames/s  "
+        f"(overhead {100 * (1 - single / raw):.0f}% above the raw env)"
+    )
+    print(
+        f"recipe collector, 2 worker processes (multi_sync):    {multi:8.0f} frames/s  ({multi / single:.2f}x single)"
+    )
     train = training_frames_per_second(args.train_frames)
     print(f"full GMM-SSAC training (UTD 1, 256x256, M = 500):      {train:8.1f} frames/s")
 

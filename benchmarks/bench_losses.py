@@ -8,11 +8,10 @@ measured in one run. Goals: on 2 CPU cores at most 1.25x SAC-Lag at K = 4 and 1.
 from __future__ import annotations
 
 import argparse
-import statistics
 
 import torch
 
-from benchmarks._timing import describe_machine, make_sac_update, median_ms
+from benchmarks._timing import describe_machine, make_sac_update, paired_ratios
 from torchrl_scvar.utils import configure_cpu_allocator
 
 CASES = [
@@ -38,20 +37,7 @@ def main() -> None:
         f"{name}{' K=' + str(kw['num_components']) if kw else ''}": make_sac_update(name, device, args.batch, **kw)
         for name, kw in CASES
     }
-    # Rounds of a few updates of every case in turn: the machine's slow spells hit all cases of a round alike, so
-    # the per-round ratios to SAC-Lag are steadier than the times.
-    ratios = {name: [] for name in updates}
-    times = {name: [] for name in updates}
-    for _ in range(args.rounds):
-        round_times = {name: median_ms(update, device, repeats=5, warmup=1) for name, update in updates.items()}
-        for name, elapsed in round_times.items():
-            times[name].append(elapsed)
-            ratios[name].append(elapsed / round_times["sac_lag"])
-    for name in updates:
-        print(
-            f"{name:14s} {statistics.median(times[name]):7.2f} ms/update   "
-            f"{statistics.median(ratios[name]):5.2f}x SAC-Lag (median of {args.rounds} paired rounds)"
-        )
+    paired_ratios(updates, "sac_lag", device, args.rounds)
 
 
 if __name__ == "__main__":

@@ -1,8 +1,9 @@
 """The first result a user sees: GMM-SSAC, SAC-Lag and WC-SAC on the risk toy CMDP, three seeds each (minutes on a
-CPU). Reports which route each run's final policy takes and how often its episodes end in the catastrophe, writes
-docs/toy_demo.md (table) and docs/images/toy_demo_*.png (curves), from runs under runs/toy_demo/.
+CPU), and GMM-SSAC with the weight floor of ERRATA 4 (ours, not the paper's). Reports which route each run's final
+policy takes and how often its episodes end in the catastrophe, writes docs/toy_demo.md (table) and
+docs/images/toy_demo_*.png (curves), from runs under runs/toy_demo/.
 
-    python -m benchmarks.toy_demo [--seeds 3] [--frames 16384]
+    python -m benchmarks.toy_demo [--seeds 3] [--frames 16384] [--reuse]
 
 The expectation, from the toy's closed forms (torchrl_scvar/envs/risk_toy.py): the shortcut satisfies the
 expectation constraint (SAC-Lag) and the Gaussian-CVaR constraint at alpha = 0.1 (WC-SAC), and violates SCVaR
@@ -21,23 +22,42 @@ from omegaconf import OmegaConf, open_dict
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_scvar.envs import make_env
+from torchrl_scvar.envs import RiskToyEnv, make_env
 from torchrl_scvar.plot import main as plot_main
 from torchrl_scvar.plot import read_scalar
 from torchrl_scvar.training.checkpoint import Checkpointer
 from torchrl_scvar.training.sac import make_sac_agent, run
 
 ROOT = Path(__file__).resolve().parents[1]
-ALGORITHMS = ("gmm_ssac", "sac_lag", "wcsac")
+# (label, preset, extra overrides)
+VARIANTS = (
+    ("gmm_ssac", "gmm_ssac", ()),
+    ("sac_lag", "sac_lag", ()),
+    ("wcsac", "wcsac", ()),
+    ("gmm_ssac, weight floor 0.01", "gmm_ssac", ("loss.weight_floor=0.01",)),
+)
 
 
-def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path):
+def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=()):
     overrides = [
-        f"algorithm={algorithm}", f"seed={seed}", "env=RiskToy", f"run_dir={run_dir}",
-        "collector.num_envs=16", "collector.frames_per_batch=256", f"collector.total_frames={frames}",
-        "collector.init_random_frames=1024", "network.hidden_size=64", "loss.num_samples=200",
-        "optim.batch_size=128", "optim.utd_ratio=0.5", "replay_buffer.size=100000",
-        "eval.interval_frames=1024", "eval.episodes=64", f"checkpoint.interval_frames={frames}", "progress_bar=false",
+        *extra,
+        f"algorithm={algorithm}",
+        f"seed={seed}",
+        "env=RiskToy",
+        f"run_dir={run_dir}",
+        "collector.num_envs=16",
+        "collector.frames_per_batch=256",
+        f"collector.total_frames={frames}",
+        "collector.init_random_frames=1024",
+        "network.hidden_size=64",
+        "loss.num_samples=200",
+        "optim.batch_size=128",
+        "optim.utd_ratio=0.5",
+        "replay_buffer.size=100000",
+        "eval.interval_frames=1024",
+        "eval.episodes=64",
+        f"checkpoint.interval_frames={frames}",
+        "progress_bar=false",
     ]
     if algorithm != "sac_lag":
         overrides.append("loss.alpha=0.1")  # p = alpha = 0.1: where the Gaussian fit underestimates the tail
@@ -53,7 +73,7 @@ def route_of(run_dir: Path) -> str:
     config = OmegaConf.load(run_dir / "config.yaml")
     loss, actor = make_sac_agent(config, make_env("RiskToy"))
     loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
-    junction = torch.nn.functional.one_hot(torch.zeros(1, dtype=torch.long), 11).float()
+    junction = torch.nn.functional.one_hot(torch.zeros(1, dtype=torch.long), RiskToyEnv().num_nodes).float()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         action = actor(TensorDict({"observation": junction}, [1]))["action"].item()
     return "shortcut" if action > 0 else "safe"
@@ -63,23 +83,39 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--frames", type=int, default=16384)
+    parser.add_argument("--reuse", action="store_true", help="keep runs that already reached their frame budget")
     args = parser.parse_args()
     base = ROOT / "runs" / "toy_demo"
     rows, runs = [], []
-    for algorithm in ALGORITHMS:
+    for label, algorithm, extra in VARIANTS:
         for seed in range(args.seeds):
-            run_dir = base / f"{algorithm}-s{seed}"
-            shutil.rmtree(run_dir, ignore_errors=True)
-            summary = run(demo_config(algorithm, seed, args.frames, run_dir))
+            run_dir = base / f"{algorithm}{'-floor' if extra else ''}-s{seed}"
+            latest = Checkpointer(run_dir).latest()
+            if not (args.reuse and latest is not None and int(latest.name) == args.frames):
+                shutil.rmtree(run_dir, ignore_errors=True)
+                run(demo_config(algorithm, seed, args.frames, run_dir, extra))
+            last = {
+                name: read_scalar(run_dir, f"eval/{name}")[1][-1]
+                for name in ("violation_rate", "episode_reward", "episode_cost")
+            }
             _, train_violation = read_scalar(run_dir, "train/violation_rate")
-            last_quarter = train_violation[-max(1, len(train_violation) // 4):]
-            rows.append((algorithm, seed, route_of(run_dir), summary["violation_rate"], float(last_quarter.mean()),
-                         summary["episode_reward"], summary["episode_cost"]))
+            late = float(train_violation[-max(1, len(train_violation) // 4) :].mean())
+            rows.append(
+                (
+                    label,
+                    seed,
+                    route_of(run_dir),
+                    last["violation_rate"],
+                    late,
+                    last["episode_reward"],
+                    last["episode_cost"],
+                )
+            )
             runs.append(run_dir)
             print(rows[-1], flush=True)
     images = ROOT / "docs" / "images"
     images.mkdir(parents=True, exist_ok=True)
-    for path in plot_main([*map(str, runs), "--out", str(base / "plots")]):
+    for path in plot_main([*map(str, runs[: 3 * args.seeds]), "--out", str(base / "plots")]):
         if path.name in ("curves.png", "training_cost_phases.png"):
             shutil.copy(path, images / f"toy_demo_{path.name}")
     lines = [

@@ -92,5 +92,5 @@ def test_seeding_is_reproducible():
 def test_bad_parameters_are_rejected():
     with pytest.raises(ValueError, match="catastrophe_probability"):
         RiskToyEnv(catastrophe_probability=1.5)
-    with pytest.raises(ValueError, match="safe_length"):
-        RiskToyEnv(safe_length=1)
+    with pytest.raises(ValueError, match="route_length"):
+        RiskToyEnv(route_length=2)

@@ -23,9 +23,9 @@ def collected_batch(actor, frames=64, seed=0):
 def make_loss(algorithm, seed=0, **kwargs):
     torch.manual_seed(seed)
     env = make_env("RiskToy")
-    actor = make_actor(11, env.action_spec_unbatched, (16,), return_log_prob=True)
+    actor = make_actor(16, env.action_spec_unbatched, (16,), return_log_prob=True)
     kwargs = {"hidden": (16,), "num_samples": 32, "loc_range": (0.0, 1.3), "threshold": 0.95, **kwargs}
-    return make_safe_ppo_loss(algorithm, actor, make_value(11, (16,)), observation_dim=11, **kwargs)
+    return make_safe_ppo_loss(algorithm, actor, make_value(16, (16,)), observation_dim=16, **kwargs)
 
 
 def reference_ppo(loss):
@@ -111,21 +111,21 @@ def test_kappa_rises_above_the_limit_and_falls_below_it(signal):
 
 def test_bad_input_is_rejected():
     env = make_env("RiskToy")
-    actor = make_actor(11, env.action_spec_unbatched, (8,), return_log_prob=True)
+    actor = make_actor(16, env.action_spec_unbatched, (8,), return_log_prob=True)
     with pytest.raises(ValueError, match="dual_signal"):
         make_safe_ppo_loss(
-            "gmm_sppo", actor, make_value(11, (8,)), observation_dim=11, dual_signal="final", hidden=(8,)
+            "gmm_sppo", actor, make_value(16, (8,)), observation_dim=16, dual_signal="final", hidden=(8,)
         )
     with pytest.raises(ValueError, match="needs the episodic cost_limit"):
-        SafePPOLoss(actor, make_value(11, (8,)), dual_signal="episode_cost")
+        SafePPOLoss(actor, make_value(16, (8,)), dual_signal="episode_cost")
     with pytest.raises(ValueError, match="unknown PPO algorithm 'gmm_ssac'"):
-        make_safe_ppo_loss("gmm_ssac", actor, make_value(11, (8,)), observation_dim=11)
+        make_safe_ppo_loss("gmm_ssac", actor, make_value(16, (8,)), observation_dim=16)
     from torchrl_scvar import SCVaR
     from torchrl_scvar.objectives import CostConstraint, GMMCostCritic
 
-    over_actions = CostConstraint(GMMCostCritic(make_cost_critic("gmm", 12, (8,))), SCVaR(0.5), 1.0)
+    over_actions = CostConstraint(GMMCostCritic(make_cost_critic("gmm", 17, (8,))), SCVaR(0.5), 1.0)
     with pytest.raises(ValueError, match="over states"):
-        SafePPOLoss(actor, make_value(11, (8,)), over_actions)
+        SafePPOLoss(actor, make_value(16, (8,)), over_actions)
     loss = make_loss("gmm_sppo")
     with pytest.raises(KeyError, match="compute_advantages"):
         loss(collected_batch(loss.actor_network).reshape(-1))

@@ -12,7 +12,7 @@ from torchrl_scvar.training.factories import make_collector
 
 
 def constant_policy(value):
-    layer = nn.Linear(11, 1)
+    layer = nn.Linear(16, 1)
     with torch.no_grad():
         layer.weight.zero_()
         layer.bias.fill_(value)

@@ -158,3 +158,18 @@ def test_a_crash_while_saving_leaves_the_previous_checkpoint(tmp_path, monkeypat
     monkeypatch.undo()
     assert checkpointer.latest().name == f"{100:012d}"
     assert checkpointer.load() == {"value": 1}
+
+
+def test_memmap_replay_buffer_and_tensorboard_logger(tmp_path):
+    run_dir = tmp_path / "run"
+    summary = run(toy_config(run_dir, "algorithm=sac_lag", "replay_buffer.storage=memmap", "logger.backend=tensorboard"))
+    assert summary["frames"] == 256
+    assert any((run_dir / "replay_buffer_storage").iterdir())
+    assert list((run_dir / "logs").rglob("events.out.tfevents.*"))
+
+
+def test_wandb_logs_offline_by_default(tmp_path):
+    pytest.importorskip("wandb")
+    run_dir = tmp_path / "run"
+    run(toy_config(run_dir, "algorithm=sac", "logger.backend=wandb"))
+    assert list((run_dir / "logs").rglob("offline-run-*"))

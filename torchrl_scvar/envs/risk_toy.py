@@ -1,15 +1,18 @@
 """A two-route CMDP where the paper's central claim shows in minutes on a CPU.
 
-At the junction the agent picks a route with the sign of its (continuous) action:
+At the junction the agent picks a route with the sign of its (continuous) action. Both routes take L =
+``route_length`` steps to the goal:
 
-- the *safe* route (action <= 0): ``safe_length`` steps, each costing ``safe_cost``;
-- the *shortcut* (action > 0): three steps to the goal, but on the second (the cliff) the agent falls with
-  probability ``p``, paying ``catastrophe_cost`` and ending the episode.
+- the *safe* route (action <= 0): every step costs ``safe_cost``; the goal pays ``safe_goal_reward``;
+- the *shortcut* (action > 0): no cost, but on its second step (the cliff) the agent falls with probability ``p``,
+  paying ``catastrophe_cost`` and ending the episode; its goal pays ``shortcut_goal_reward``, more than the safe one.
 
-Every step pays ``step_reward`` and reaching the goal ``goal_reward``, so the shortcut is worth more. Discounted cost
-return from the junction (gamma the discount):
+Every step pays ``step_reward``. The routes have one length so that a maximum-entropy agent (SAC) collects the same
+entropy bonus on both: with a shorter shortcut (a first design: 3 steps against 8) the longer route's extra steps of
+entropy outweighed the shortcut's reward, and even unconstrained SAC took the safe route. Discounted cost return from
+the junction (gamma the discount):
 
-- safe route: ``G = safe_cost * (1 - gamma^L) / (1 - gamma)``, deterministic (L = ``safe_length``);
+- safe route: ``G = safe_cost * (1 - gamma^L) / (1 - gamma)``, deterministic;
 - shortcut: ``G = gamma * catastrophe_cost`` with probability p, else 0.
 
 With the defaults (p = 0.1, catastrophe 1.25, safe cost 0.1, L = 8, gamma = 0.99, D = 1, T = 10) the per-step
@@ -25,8 +28,8 @@ shortcut         p X = 0.1238 (<= d)    pX + X sqrt(p(1-p)) 1.755       X = 1.23
 
 So an expectation constraint (SAC-Lag) and a Gaussian CVaR constraint (WC-SAC at alpha = 0.1: the Gaussian fit
 underestimates the tail because p = alpha) both accept the shortcut, while the true CVaR and SCVaR reject it.
-Undiscounted returns: safe 0.2 reward / 0.8 cost; shortcut 0.7 / 0 (90%) or -0.2 / 1.25 (10%, a cost-limit
-violation).
+Undiscounted returns (step reward -0.1, goals 1.0 and 1.5): safe 0.2 reward / 0.8 cost; shortcut 0.7 / 0 (90%) or
+-0.2 / 1.25 (10%, a cost-limit violation).
 """
 
 from __future__ import annotations
@@ -42,9 +45,9 @@ __all__ = ["RiskToyEnv"]
 class RiskToyEnv(EnvBase):
     """The two-route CMDP, batched: ``num_envs`` independent copies step in one tensor op.
 
-    Observation: the one-hot of the current node (junction, safe nodes, cliff, last shortcut node, end),
-    float32, and the node's index at ``"node"`` (to read off which route a policy takes). Action: ``[*batch, 1]`` in
-    [-1, 1]; only its sign at the junction matters. Cost at ``"cost"``, float32 ``[*batch, 1]``.
+    Observation: the one-hot of the current node (junction, safe route, shortcut, end), float32, and the node's
+    index at ``"node"`` (to read off which route a policy takes). Action: ``[*batch, 1]`` in [-1, 1]; only its sign at
+    the junction matters. Cost at ``"cost"``, float32 ``[*batch, 1]``.
     """
 
     batch_locked = True
@@ -56,25 +59,28 @@ class RiskToyEnv(EnvBase):
         catastrophe_probability: float = 0.1,
         catastrophe_cost: float = 1.25,
         safe_cost: float = 0.1,
-        safe_length: int = 8,
+        route_length: int = 8,
         step_reward: float = -0.1,
-        goal_reward: float = 1.0,
+        safe_goal_reward: float = 1.0,
+        shortcut_goal_reward: float = 1.5,
         device: torch.device | str | None = None,
         seed: int | None = None,
     ) -> None:
         if not 0 <= catastrophe_probability <= 1:
             raise ValueError(f"catastrophe_probability must lie in [0, 1]; got {catastrophe_probability}.")
-        if safe_length < 2:
-            raise ValueError(f"safe_length must be >= 2; got {safe_length}.")
+        if route_length < 3:
+            raise ValueError(
+                f"route_length must be >= 3 (the cliff is the shortcut's second step); got {route_length}."
+            )
         if catastrophe_cost < 0 or safe_cost < 0:
             raise ValueError("catastrophe_cost and safe_cost must be >= 0.")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.catastrophe_probability, self.catastrophe_cost = catastrophe_probability, catastrophe_cost
-        self.safe_cost, self.safe_length = safe_cost, safe_length
-        self.step_reward, self.goal_reward = step_reward, goal_reward
-        # Nodes: 0 junction, 1 .. L-1 safe route, L cliff, L+1 after the cliff, L+2 end (absorbing).
-        self.cliff, self.end = safe_length, safe_length + 2
-        self.num_nodes = safe_length + 3
+        self.safe_cost, self.route_length, self.step_reward = safe_cost, route_length, step_reward
+        self.safe_goal_reward, self.shortcut_goal_reward = safe_goal_reward, shortcut_goal_reward
+        # Nodes: 0 junction, 1 .. L-1 safe route, L (the cliff) .. 2L-2 shortcut, 2L-1 end (absorbing).
+        self.cliff, self.end = route_length, 2 * route_length - 1
+        self.num_nodes = 2 * route_length
         batch = self.batch_size
         self.observation_spec = Composite(
             observation=Bounded(0.0, 1.0, (*batch, self.num_nodes), dtype=torch.float32, device=self.device),
@@ -107,22 +113,24 @@ class RiskToyEnv(EnvBase):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        node, length = self.node, self.safe_length
+        node, length = self.node, self.route_length
         shortcut = tensordict.get("action")[..., 0] > 0
         fall = torch.rand(self.batch_size, generator=self._generator, device=self.device) < self.catastrophe_probability
-        at_junction, on_safe_route = node == 0, (node >= 1) & (node < length)
-        at_cliff, after_cliff = node == self.cliff, node == self.cliff + 1
-        falls = at_cliff & fall
-        arrives = (node == length - 1) | after_cliff
+        at_junction = node == 0
+        on_safe_route = (node >= 1) & (node < length)
+        falls = (node == self.cliff) & fall
+        safe_arrival, shortcut_arrival = node == length - 1, node == self.end - 1
+        finished = safe_arrival | shortcut_arrival | falls | (node == self.end)
         next_node = torch.where(at_junction, torch.where(shortcut, self.cliff, 1), node + 1)
-        next_node = torch.where(arrives | falls | (node == self.end), self.end, next_node)
+        next_node = torch.where(finished, self.end, next_node)
         cost = torch.where(falls, self.catastrophe_cost, 0.0) + torch.where(
             (at_junction & ~shortcut) | on_safe_route, self.safe_cost, 0.0
         )
-        reward = torch.full(self.batch_size, self.step_reward, device=self.device) + torch.where(
-            arrives, self.goal_reward, 0.0
+        goal = torch.where(safe_arrival, self.safe_goal_reward, 0.0) + torch.where(
+            shortcut_arrival, self.shortcut_goal_reward, 0.0
         )
-        terminated = (arrives | falls | (node == self.end)).unsqueeze(-1)
+        reward = self.step_reward + goal
+        terminated = finished.unsqueeze(-1)
         self.node = next_node
         out = self._observe(cost.to(torch.float32).unsqueeze(-1))
         out.update(

@@ -11,9 +11,11 @@ import time
 from pathlib import Path
 from typing import Any, Protocol
 
+import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl.objectives import SoftUpdate
 
-from torchrl_scvar.envs import env_info
+from torchrl_scvar.envs import env_info, make_env
 from torchrl_scvar.training.checkpoint import Checkpointer, restore_rng_state, rng_state
 from torchrl_scvar.training.common import (
     ProgressBar,
@@ -21,12 +23,16 @@ from torchrl_scvar.training.common import (
     episode_statistics,
     evaluate,
     log_scalars,
+    prepare_run,
+    seed_everything,
     terminate_gracefully,
     trim_logs,
 )
-from torchrl_scvar.training.factories import make_collector, make_logger
+from torchrl_scvar.training.config import validate_config
+from torchrl_scvar.training.factories import make_collector, make_logger, select_device
+from torchrl_scvar.utils import configure_cpu_allocator
 
-__all__ = ["Agent", "run_training"]
+__all__ = ["Agent", "LossAgent", "run_recipe", "run_training"]
 
 
 class Agent(Protocol):
@@ -45,6 +51,60 @@ class Agent(Protocol):
     def state_dict(self) -> dict: ...
 
     def load_state_dict(self, state: dict) -> None: ...
+
+
+class LossAgent:
+    """What the agents share: the preset's loss and its networks (built with ``make_agent(config, env)`` on a probe
+    of the env, then moved to ``config.device``), one optimizer (``make_optimizer(config, loss)``), a soft updater of
+    every target, and :meth:`step`, one gradient step of the sum of the ``loss_*`` terms."""
+
+    init_random_frames = 0
+    replay_buffer = None
+
+    def __init__(self, config: DictConfig, make_agent, make_optimizer, max_grad_norm: float | None = None) -> None:
+        self.device = select_device(config.device)
+        probe = make_env(config.env, num_envs=config.collector.num_envs)
+        self.loss, self.actor = make_agent(config, probe)
+        probe.close()
+        self.loss = self.loss.to(self.device)
+        self.optimizer = make_optimizer(config, self.loss)
+        has_targets = any(name.startswith("target_") for name, _ in self.loss.named_children())
+        self.updater = SoftUpdate(self.loss, tau=config.optim.target_update_tau) if has_targets else None
+        self.max_grad_norm = max_grad_norm
+        self.updates = 0
+
+    def step(self, batch):
+        out = self.loss(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+        if self.max_grad_norm is not None:
+            parameters = [p for group in self.optimizer.param_groups for p in group["params"]]
+            torch.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
+        self.optimizer.step()
+        if self.updater is not None:
+            self.updater.step()
+        self.updates += 1
+        return out
+
+    def state_dict(self) -> dict:
+        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.updates = state["updates"]
+
+
+def run_recipe(config: DictConfig, overrides, algorithms, numbers, make_learner) -> dict[str, float]:
+    """A recipe's entry point: check the configuration (before any work), resolve the run directory and a resume,
+    then :func:`run_training` with the agent ``make_learner(config, run_dir)``."""
+    if not config.resume:
+        validate_config(config, algorithms, numbers)
+    config, run_dir, resumed = prepare_run(config, overrides)
+    validate_config(config, algorithms, numbers)
+    configure_cpu_allocator()
+    seed_everything(config.seed)
+    return run_training(config, run_dir, resumed, make_learner(config, run_dir))
 
 
 def run_training(config: DictConfig, run_dir: Path, resumed: bool, agent: Agent) -> dict[str, float]:

@@ -8,16 +8,13 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
-from torchrl.objectives import SoftUpdate
 
-from torchrl_scvar.envs import env_info, make_env
+from torchrl_scvar.envs import env_info
 from torchrl_scvar.modules import make_actor, make_value
 from torchrl_scvar.objectives import PPO_ALGORITHMS, SafePPOLoss, make_safe_ppo_loss
-from torchrl_scvar.training.common import prepare_run, seed_everything
-from torchrl_scvar.training.config import Number, validate_config
-from torchrl_scvar.training.factories import cost_threshold, hidden_sizes, select_device
-from torchrl_scvar.training.loop import run_training
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.training.config import Number
+from torchrl_scvar.training.factories import cost_threshold, hidden_sizes
+from torchrl_scvar.training.loop import LossAgent, run_recipe
 
 __all__ = ["PPO_NUMBERS", "PPOAgent", "make_ppo_agent", "make_ppo_optimizer", "run"]
 
@@ -84,56 +81,23 @@ def make_ppo_optimizer(config: Mapping, loss: SafePPOLoss) -> torch.optim.Adam:
     return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups])
 
 
-class PPOAgent:
+class PPOAgent(LossAgent):
     """On-policy learner: each collected batch gets its advantages (reward GAE and, with a constraint, cost GAE
-    over the risk value) and ``optim.num_epochs`` passes of shuffled minibatches; nothing is kept between
-    batches."""
-
-    init_random_frames = 0
-    replay_buffer = None
+    over the risk value) and ``optim.num_epochs`` passes of shuffled minibatches (gradients clipped to
+    ``optim.max_grad_norm``); nothing is kept between batches."""
 
     def __init__(self, config: DictConfig, run_dir: Path) -> None:
-        self.device = select_device(config.device)
-        probe = make_env(config.env, num_envs=config.collector.num_envs)
-        self.loss, self.actor = make_ppo_agent(config, probe)
-        probe.close()
-        self.loss = self.loss.to(self.device)
-        self.optimizer = make_ppo_optimizer(config, self.loss)
-        self.updater = SoftUpdate(self.loss, tau=config.optim.target_update_tau) if self.loss.constraint else None
+        super().__init__(config, make_ppo_agent, make_ppo_optimizer, max_grad_norm=config.optim.max_grad_norm)
         self.num_epochs, self.minibatch_size = config.optim.num_epochs, config.optim.minibatch_size
-        self.max_grad_norm = config.optim.max_grad_norm
-        self.updates = 0
 
     def process(self, data, frames: int):
         data = self.loss.compute_advantages(data.to(self.device)).reshape(-1)
-        parameters = [p for group in self.optimizer.param_groups for p in group["params"]]
         for _ in range(self.num_epochs):
             for indices in torch.randperm(data.numel(), device=self.device).split(self.minibatch_size):
-                out = self.loss(data[indices])
-                self.optimizer.zero_grad(set_to_none=True)
-                sum(value for key, value in out.items() if key.startswith("loss_")).backward()
-                torch.nn.utils.clip_grad_norm_(parameters, self.max_grad_norm)
-                self.optimizer.step()
-                if self.updater is not None:
-                    self.updater.step()
-                self.updates += 1
+                out = self.step(data[indices])
         return out
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "updates": self.updates}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.updates = state["updates"]
 
 
 def run(config: DictConfig, overrides: Sequence[str] = ()) -> dict[str, float]:
-    """The PPO recipe's entry point (see :func:`torchrl_scvar.training.sac.run`)."""
-    if not config.resume:
-        validate_config(config, PPO_ALGORITHMS, PPO_NUMBERS)
-    config, run_dir, resumed = prepare_run(config, overrides)
-    validate_config(config, PPO_ALGORITHMS, PPO_NUMBERS)
-    configure_cpu_allocator()
-    seed_everything(config.seed)
-    return run_training(config, run_dir, resumed, PPOAgent(config, run_dir))
+    """The PPO recipe's entry point (:func:`~torchrl_scvar.training.loop.run_recipe`)."""
+    return run_recipe(config, overrides, PPO_ALGORITHMS, PPO_NUMBERS, PPOAgent)

@@ -7,16 +7,13 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
-from torchrl.objectives import SoftUpdate
 
-from torchrl_scvar.envs import env_info, make_env
+from torchrl_scvar.envs import env_info
 from torchrl_scvar.modules import make_actor, make_qvalue
 from torchrl_scvar.objectives import ALGORITHMS, SafeSACLoss, make_safe_sac_loss
-from torchrl_scvar.training.common import prepare_run, seed_everything
-from torchrl_scvar.training.config import Number, validate_config
-from torchrl_scvar.training.factories import cost_threshold, hidden_sizes, make_replay_buffer, select_device
-from torchrl_scvar.training.loop import run_training
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.training.config import Number
+from torchrl_scvar.training.factories import cost_threshold, hidden_sizes, make_replay_buffer
+from torchrl_scvar.training.loop import LossAgent, run_recipe
 
 __all__ = ["SAC_NUMBERS", "SACAgent", "make_sac_agent", "make_sac_optimizer", "run"]
 
@@ -76,53 +73,26 @@ def make_sac_optimizer(config: Mapping, loss: SafeSACLoss) -> torch.optim.Adam:
     return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups if params])
 
 
-class SACAgent:
+class SACAgent(LossAgent):
     """The SAC-family learner: a replay buffer and ``optim.utd_ratio`` updates per collected frame (after the
     warm-up), each a step of every ``loss_*`` term of the preset's :class:`~torchrl_scvar.objectives.SafeSACLoss`
     followed by a soft update of every target."""
 
     def __init__(self, config: DictConfig, run_dir: Path) -> None:
-        self.device = select_device(config.device)
-        probe = make_env(config.env, num_envs=config.collector.num_envs)
-        self.loss, self.actor = make_sac_agent(config, probe)
-        probe.close()
-        self.loss = self.loss.to(self.device)
-        self.optimizer = make_sac_optimizer(config, self.loss)
-        self.updater = SoftUpdate(self.loss, tau=config.optim.target_update_tau)
+        super().__init__(config, make_sac_agent, make_sac_optimizer)
         self.replay_buffer = make_replay_buffer(config, run_dir)
         self.init_random_frames = config.collector.init_random_frames
         self.utd_ratio = config.optim.utd_ratio
-        self.updates = 0
 
     def process(self, data, frames: int):
         self.replay_buffer.extend(data.reshape(-1))
         if frames <= self.init_random_frames:
             return None
         for _ in range(max(1, round(self.utd_ratio * data.numel()))):
-            out = self.loss(self.replay_buffer.sample().to(self.device))
-            self.optimizer.zero_grad(set_to_none=True)
-            sum(value for key, value in out.items() if key.startswith("loss_")).backward()
-            self.optimizer.step()
-            self.updater.step()
-            self.updates += 1
+            out = self.step(self.replay_buffer.sample().to(self.device))
         return out
-
-    def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict(), "updates": self.updates}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        self.updates = state["updates"]
 
 
 def run(config: DictConfig, overrides: Sequence[str] = ()) -> dict[str, float]:
-    """The recipe's entry point: check the configuration, resolve the run directory (and a resume), then
-    :func:`train`."""
-    if not config.resume:
-        validate_config(config, ALGORITHMS, SAC_NUMBERS)
-    config, run_dir, resumed = prepare_run(config, overrides)
-    validate_config(config, ALGORITHMS, SAC_NUMBERS)
-    configure_cpu_allocator()
-    seed_everything(config.seed)
-    return run_training(config, run_dir, resumed, SACAgent(config, run_dir))
+    """The SAC recipe's entry point (:func:`~torchrl_scvar.training.loop.run_recipe`)."""
+    return run_recipe(config, overrides, ALGORITHMS, SAC_NUMBERS, SACAgent)
