@@ -37,6 +37,14 @@ def raw_steps_per_second(frames: int) -> float:
     return frames / (time.perf_counter() - start)
 
 
+def rollout_frames_per_second(env, frames: int) -> float:
+    policy = RandomPolicy(env.action_spec)
+    env.rollout(100, policy, break_when_any_done=False)
+    start = time.perf_counter()
+    data = env.rollout(frames, policy, break_when_any_done=False)
+    return data.numel() / (time.perf_counter() - start)
+
+
 def recipe_config(*overrides):
     with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base=None):
         config = compose(config_name="sac_scvar", overrides=list(overrides))
@@ -84,10 +92,22 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=20000)
     parser.add_argument("--train-frames", type=int, default=3000)
     args = parser.parse_args()
+    from torchrl.envs import GymEnv
+
     raw = raw_steps_per_second(args.frames)
+    bare = rollout_frames_per_second(GymEnv("Hopper-v4"), args.frames)
+    ours = rollout_frames_per_second(make_env("HopperVelocity"), args.frames)
     single = collector_frames_per_second("single", args.frames)
     multi = collector_frames_per_second("multi_sync", args.frames)
     print(f"raw gymnasium HopperVelocity (VelocityCost wrapper): {raw:8.0f} steps/s")
+    print(
+        f"TorchRL GymEnv('Hopper-v4').rollout, no transforms:   {bare:8.0f} frames/s  "
+        f"(overhead {100 * (1 - bare / raw):.0f}%: TorchRL's own)"
+    )
+    print(
+        f"make_env('HopperVelocity').rollout (our transforms):  {ours:8.0f} frames/s  "
+        f"(overhead {100 * (1 - ours / raw):.0f}%)"
+    )
     print(
         f"recipe collector, single process:                     {single:8.0f} frames/s  "
         f"(overhead {100 * (1 - single / raw):.0f}% above the raw env)"

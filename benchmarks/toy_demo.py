@@ -35,6 +35,7 @@ VARIANTS = (
     ("sac_lag", "sac_lag", ()),
     ("wcsac", "wcsac", ()),
     ("gmm_ssac, weight floor 0.01", "gmm_ssac", ("loss.weight_floor=0.01",)),
+    ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",)),
 )
 
 
@@ -89,7 +90,7 @@ def main() -> None:
     rows, runs = [], []
     for label, algorithm, extra in VARIANTS:
         for seed in range(args.seeds):
-            run_dir = base / f"{algorithm}{'-floor' if extra else ''}-s{seed}"
+            run_dir = base / f"{label.replace(', ', '-').replace(' ', '_')}-s{seed}"
             latest = Checkpointer(run_dir).latest()
             if not (args.reuse and latest is not None and int(latest.name) == args.frames):
                 shutil.rmtree(run_dir, ignore_errors=True)

@@ -162,7 +162,9 @@ def test_a_crash_while_saving_leaves_the_previous_checkpoint(tmp_path, monkeypat
 
 def test_memmap_replay_buffer_and_tensorboard_logger(tmp_path):
     run_dir = tmp_path / "run"
-    summary = run(toy_config(run_dir, "algorithm=sac_lag", "replay_buffer.storage=memmap", "logger.backend=tensorboard"))
+    summary = run(
+        toy_config(run_dir, "algorithm=sac_lag", "replay_buffer.storage=memmap", "logger.backend=tensorboard")
+    )
     assert summary["frames"] == 256
     assert any((run_dir / "replay_buffer_storage").iterdir())
     assert list((run_dir / "logs").rglob("events.out.tfevents.*"))

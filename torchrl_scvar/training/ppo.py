@@ -54,6 +54,7 @@ def make_ppo_agent(config: Mapping, env) -> tuple[SafePPOLoss, torch.nn.Module]:
         blend=loss_config["blend"],
         num_samples=loss_config["num_samples"],
         weight_floor=loss_config["weight_floor"],
+        augmented_scale=loss_config.get("augmented_scale"),
         loc_range=tuple(loss_config["loc_range"] or (0.0, info.max_cost_return(config["gamma"]))),
         ppo_kwargs={
             "clip_epsilon": loss_config["clip_epsilon"],

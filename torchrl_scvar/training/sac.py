@@ -49,6 +49,7 @@ def make_sac_agent(config: Mapping, env) -> tuple[SafeSACLoss, torch.nn.Module]:
         blend=loss_config["blend"],
         num_samples=loss_config["num_samples"],
         weight_floor=loss_config["weight_floor"],
+        augmented_scale=loss_config.get("augmented_scale"),
         loc_range=tuple(loss_config["loc_range"] or (0.0, env_info(config["env"]).max_cost_return(config["gamma"]))),
         sac_kwargs={"loss_function": "l2", "alpha_init": loss_config["entropy_init"]},
     )
