@@ -19,11 +19,13 @@ from torchrl_scvar.envs import env_info, make_env
 from torchrl_scvar.risk import discounted_threshold
 
 __all__ = [
+    "constraint_options",
     "cost_threshold",
     "hidden_sizes",
     "make_collector",
     "make_env_factory",
     "make_logger",
+    "make_optimizer",
     "make_replay_buffer",
 ]
 
@@ -40,6 +42,36 @@ def cost_threshold(config: Mapping) -> float:
     cost_limit = info.cost_limit if config["cost_limit"] is None else config["cost_limit"]
     horizon = info.horizon if config["horizon"] is None else config["horizon"]
     return discounted_threshold(float(cost_limit), config["gamma"], int(horizon))
+
+
+def constraint_options(config: Mapping) -> dict:
+    """The keyword arguments of :func:`~torchrl_scvar.objectives.make_constraint` that the ``loss`` section sets."""
+    loss = config["loss"]
+    return {
+        "hidden": hidden_sizes(config),
+        "alpha": loss["alpha"],
+        "num_components": loss["num_components"],
+        "regression": loss["regression"],
+        "blend": loss["blend"],
+        "num_samples": loss["num_samples"],
+        "weight_floor": loss["weight_floor"],
+        "augmented_scale": loss.get("augmented_scale"),
+        "loc_range": tuple(loss["loc_range"] or (0.0, env_info(config["env"]).max_cost_return(config["gamma"]))),
+    }
+
+
+def make_optimizer(config: Mapping, groups: list[tuple[str, list]], loss) -> torch.optim.Adam:
+    """One Adam over named parameter groups, each at its own learning rate ``optim.lr.<name>``; the constraint's
+    ``cost_critic`` and ``lagrange`` groups are added when ``loss`` has one. Adam adapts per parameter, so this is
+    the same as one optimizer per group."""
+    if loss.constraint is not None:
+        groups = [
+            *groups,
+            ("cost_critic", list(loss.constraint.cost_critic_network_params.values(True, True))),
+            ("lagrange", list(loss.constraint.lagrange.parameters())),
+        ]
+    lr = config["optim"]["lr"]
+    return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups if params])
 
 
 def make_env_factory(config: Mapping, seed_offset: int = 0) -> Callable[[], EnvBase]:

@@ -13,7 +13,7 @@ from torchrl_scvar.envs import env_info
 from torchrl_scvar.modules import make_actor, make_value
 from torchrl_scvar.objectives import PPO_ALGORITHMS, SafePPOLoss, make_safe_ppo_loss
 from torchrl_scvar.training.config import Number
-from torchrl_scvar.training.factories import cost_threshold, hidden_sizes
+from torchrl_scvar.training.factories import constraint_options, cost_threshold, hidden_sizes, make_optimizer
 from torchrl_scvar.training.loop import LossAgent, run_recipe
 
 __all__ = ["PPO_NUMBERS", "PPOAgent", "make_ppo_agent", "make_ppo_optimizer", "run"]
@@ -47,39 +47,25 @@ def make_ppo_agent(config: Mapping, env) -> tuple[SafePPOLoss, torch.nn.Module]:
         gae_lambda=loss_config["gae_lambda"],
         dual_signal=loss_config["dual_signal"],
         cost_limit=info.cost_limit if config["cost_limit"] is None else float(config["cost_limit"]),
-        hidden=hidden,
-        alpha=loss_config["alpha"],
-        num_components=loss_config["num_components"],
-        regression=loss_config["regression"],
-        blend=loss_config["blend"],
-        num_samples=loss_config["num_samples"],
-        weight_floor=loss_config["weight_floor"],
-        augmented_scale=loss_config.get("augmented_scale"),
-        loc_range=tuple(loss_config["loc_range"] or (0.0, info.max_cost_return(config["gamma"]))),
         ppo_kwargs={
             "clip_epsilon": loss_config["clip_epsilon"],
             "entropy_coeff": loss_config["entropy_coeff"],
             "critic_coeff": loss_config["critic_coeff"],
             "loss_critic_type": "l2",
         },
+        **constraint_options(config),
     )
     return loss, actor
 
 
 def make_ppo_optimizer(config: Mapping, loss: SafePPOLoss) -> torch.optim.Adam:
-    """One Adam over named groups at their own learning rates: ``actor``, ``critic`` (the reward value),
-    ``cost_critic`` and ``lagrange``."""
-    lr = config["optim"]["lr"]
+    """Adam over the groups ``actor``, ``critic`` (the reward value) and, with a constraint, ``cost_critic`` and
+    ``lagrange``, each at its ``optim.lr``."""
     groups = [
         ("actor", list(loss.actor_network_params.values(True, True))),
         ("critic", list(loss.critic_network_params.values(True, True))),
     ]
-    if loss.constraint is not None:
-        groups += [
-            ("cost_critic", list(loss.constraint.cost_critic_network_params.values(True, True))),
-            ("lagrange", list(loss.constraint.lagrange.parameters())),
-        ]
-    return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups])
+    return make_optimizer(config, groups, loss)
 
 
 class PPOAgent(LossAgent):

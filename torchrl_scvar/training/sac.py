@@ -8,11 +8,16 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig
 
-from torchrl_scvar.envs import env_info
 from torchrl_scvar.modules import make_actor, make_qvalue
 from torchrl_scvar.objectives import ALGORITHMS, SafeSACLoss, make_safe_sac_loss
 from torchrl_scvar.training.config import Number
-from torchrl_scvar.training.factories import cost_threshold, hidden_sizes, make_replay_buffer
+from torchrl_scvar.training.factories import (
+    constraint_options,
+    cost_threshold,
+    hidden_sizes,
+    make_optimizer,
+    make_replay_buffer,
+)
 from torchrl_scvar.training.loop import LossAgent, run_recipe
 
 __all__ = ["SAC_NUMBERS", "SACAgent", "make_sac_agent", "make_sac_optimizer", "run"]
@@ -33,7 +38,6 @@ def make_sac_agent(config: Mapping, env) -> tuple[SafeSACLoss, torch.nn.Module]:
     hidden = hidden_sizes(config)
     algorithm = ALGORITHMS[config["algorithm"]]
     actor = make_actor(observation_dim, action_spec, hidden, risk_level_head=algorithm.adaptive_risk_level)
-    loss_config = config["loss"]
     loss = make_safe_sac_loss(
         config["algorithm"],
         actor,
@@ -42,36 +46,21 @@ def make_sac_agent(config: Mapping, env) -> tuple[SafeSACLoss, torch.nn.Module]:
         action_dim=action_spec.shape[-1],
         threshold=cost_threshold(config),
         gamma=config["gamma"],
-        hidden=hidden,
-        alpha=loss_config["alpha"],
-        num_components=loss_config["num_components"],
-        regression=loss_config["regression"],
-        blend=loss_config["blend"],
-        num_samples=loss_config["num_samples"],
-        weight_floor=loss_config["weight_floor"],
-        augmented_scale=loss_config.get("augmented_scale"),
-        loc_range=tuple(loss_config["loc_range"] or (0.0, env_info(config["env"]).max_cost_return(config["gamma"]))),
-        sac_kwargs={"loss_function": "l2", "alpha_init": loss_config["entropy_init"]},
+        sac_kwargs={"loss_function": "l2", "alpha_init": config["loss"]["entropy_init"]},
+        **constraint_options(config),
     )
     return loss, actor
 
 
 def make_sac_optimizer(config: Mapping, loss: SafeSACLoss) -> torch.optim.Adam:
-    """One Adam over named parameter groups, each at its own learning rate (``optim.lr``): ``actor``, ``critic``
-    (the reward Q's), ``cost_critic``, ``alpha`` (the entropy temperature) and ``lagrange`` (the dual weight).
-    Adam adapts per parameter, so this is the same as one optimizer per group."""
-    lr = config["optim"]["lr"]
+    """Adam over the groups ``actor``, ``critic`` (the reward Q's), ``alpha`` (the entropy temperature) and, with a
+    constraint, ``cost_critic`` and ``lagrange``, each at its ``optim.lr``."""
     groups = [
         ("actor", list(loss.actor_network_params.values(True, True))),
         ("critic", list(loss.qvalue_network_params.values(True, True))),
         ("alpha", [loss.log_alpha]),
     ]
-    if loss.constraint is not None:
-        groups += [
-            ("cost_critic", list(loss.constraint.cost_critic_network_params.values(True, True))),
-            ("lagrange", list(loss.constraint.lagrange.parameters())),
-        ]
-    return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups if params])
+    return make_optimizer(config, groups, loss)
 
 
 class SACAgent(LossAgent):
