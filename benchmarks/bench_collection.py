@@ -1,16 +1,18 @@
-"""Collection speed on HopperVelocity: the raw gymnasium env, the recipe's single-process collector, two worker
-processes, and full GMM-SSAC training, all measured in one run. Goal: the collector's overhead above the raw env
-under 30% single-process.
+"""Collection speed on HopperVelocity: the raw gymnasium env, the recipe's single-process collector (one env, and
+``--num-envs`` copies stepped as one batched env), two worker processes, and full GMM-SSAC training, all measured in
+one run. Goal: the collector's overhead above the raw env under 30% single-process.
 
-    python -m benchmarks.bench_collection [--frames 20000] [--train-frames 3000]
+    python -m benchmarks.bench_collection [--frames 20000] [--num-envs 32] [--train-frames 3000]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import tempfile
 import time
 
+import gymnasium
 import numpy as np
 from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
@@ -24,24 +26,34 @@ from torchrl_scvar.training.factories import make_collector
 RECIPES = __import__("pathlib").Path(__file__).resolve().parents[1] / "recipes"
 
 
-def raw_steps_per_second(frames: int) -> float:
-    env = make_velocity_task("HopperVelocity", 1000)
-    env.reset(seed=0)
+def raw_steps_per_second(frames: int, num_envs: int = 1) -> float:
+    """Random actions through the gymnasium env itself (``num_envs`` copies: a ``SyncVectorEnv`` auto-resetting on
+    its own)."""
     rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, (frames, *env.action_space.shape)).astype(np.float32)
+    if num_envs == 1:
+        env = make_velocity_task("HopperVelocity", 1000)
+        env.reset(seed=0)
+        actions = rng.uniform(-1, 1, (frames, *env.action_space.shape)).astype(np.float32)
+        start = time.perf_counter()
+        for action in actions:
+            _, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                env.reset()
+        return frames / (time.perf_counter() - start)
+    env = gymnasium.vector.SyncVectorEnv([functools.partial(make_velocity_task, "HopperVelocity", 1000)] * num_envs)
+    env.reset(seed=0)
+    actions = rng.uniform(-1, 1, (frames // num_envs, *env.action_space.shape)).astype(np.float32)
     start = time.perf_counter()
     for action in actions:
-        _, _, terminated, truncated, _ = env.step(action)
-        if terminated or truncated:
-            env.reset()
-    return frames / (time.perf_counter() - start)
+        env.step(action)
+    return len(actions) * num_envs / (time.perf_counter() - start)
 
 
-def rollout_frames_per_second(env, frames: int) -> float:
+def rollout_frames_per_second(env, steps: int) -> float:
     policy = RandomPolicy(env.action_spec)
     env.rollout(100, policy, break_when_any_done=False)
     start = time.perf_counter()
-    data = env.rollout(frames, policy, break_when_any_done=False)
+    data = env.rollout(steps, policy, break_when_any_done=False)
     return data.numel() / (time.perf_counter() - start)
 
 
@@ -53,10 +65,16 @@ def recipe_config(*overrides):
     return config
 
 
-def collector_frames_per_second(kind: str, frames: int) -> float:
-    config = recipe_config(f"collector.kind={kind}", "collector.num_workers=2", "collector.frames_per_batch=1000")
-    policy = RandomPolicy(make_env("HopperVelocity").action_spec)
-    collector = make_collector(config, policy, total_frames=frames + 1000)
+def collector_frames_per_second(kind: str, frames: int, num_envs: int = 1) -> float:
+    batch = 1000 // (2 * num_envs) * 2 * num_envs
+    config = recipe_config(
+        f"collector.kind={kind}",
+        "collector.num_workers=2",
+        f"collector.num_envs={num_envs}",
+        f"collector.frames_per_batch={batch}",
+    )
+    policy = RandomPolicy(make_env("HopperVelocity", num_envs=num_envs).action_spec)
+    collector = make_collector(config, policy, total_frames=(frames // batch + 1) * batch)
     iterator = iter(collector)
     next(iterator)  # workers started and warmed up
     start, collected = time.perf_counter(), 0
@@ -90,33 +108,41 @@ def training_frames_per_second(frames: int) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=20000)
+    parser.add_argument("--num-envs", type=int, default=32)
     parser.add_argument("--train-frames", type=int, default=3000)
     args = parser.parse_args()
     from torchrl.envs import GymEnv
 
+    envs = args.num_envs
     raw = raw_steps_per_second(args.frames)
-    bare = rollout_frames_per_second(GymEnv("Hopper-v4"), args.frames)
-    ours = rollout_frames_per_second(make_env("HopperVelocity"), args.frames)
-    single = collector_frames_per_second("single", args.frames)
+    rows = [
+        ("raw gymnasium HopperVelocity (VelocityCost wrapper)", raw, ""),
+        (f"raw gymnasium SyncVectorEnv of {envs} copies", raw_steps_per_second(args.frames, envs), ""),
+        (
+            "TorchRL GymEnv('Hopper-v4').rollout, no transforms",
+            rollout_frames_per_second(GymEnv("Hopper-v4"), args.frames),
+            "",
+        ),
+        ("make_env('HopperVelocity').rollout", rollout_frames_per_second(make_env("HopperVelocity"), args.frames), ""),
+        (
+            f"make_env('HopperVelocity', num_envs={envs}).rollout",
+            rollout_frames_per_second(make_env("HopperVelocity", num_envs=envs), args.frames // envs),
+            "",
+        ),
+        ("recipe collector, single process", collector_frames_per_second("single", args.frames), ""),
+        (
+            f"recipe collector, single process, num_envs={envs}",
+            collector_frames_per_second("single", args.frames, envs),
+            "",
+        ),
+    ]
+    single = rows[-2][1]
     multi = collector_frames_per_second("multi_sync", args.frames)
-    print(f"raw gymnasium HopperVelocity (VelocityCost wrapper): {raw:8.0f} steps/s")
-    print(
-        f"TorchRL GymEnv('Hopper-v4').rollout, no transforms:   {bare:8.0f} frames/s  "
-        f"(overhead {100 * (1 - bare / raw):.0f}%: TorchRL's own)"
-    )
-    print(
-        f"make_env('HopperVelocity').rollout (our transforms):  {ours:8.0f} frames/s  "
-        f"(overhead {100 * (1 - ours / raw):.0f}%)"
-    )
-    print(
-        f"recipe collector, single process:                     {single:8.0f} frames/s  "
-        f"(overhead {100 * (1 - single / raw):.0f}% above the raw env)"
-    )
-    print(
-        f"recipe collector, 2 worker processes (multi_sync):    {multi:8.0f} frames/s  ({multi / single:.2f}x single)"
-    )
+    rows.append(("recipe collector, 2 worker processes (multi_sync)", multi, f"{multi / single:.2f}x single"))
+    for name, speed, note in rows:
+        print(f"{name:<58} {speed:8.0f} frames/s  overhead above the raw env {100 * (1 - speed / raw):3.0f}%  {note}")
     train = training_frames_per_second(args.train_frames)
-    print(f"full GMM-SSAC training (UTD 1, 256x256, M = 500):      {train:8.1f} frames/s")
+    print(f"{'full GMM-SSAC training (UTD 1, 256x256, M = 500)':<58} {train:8.1f} frames/s")
 
 
 if __name__ == "__main__":

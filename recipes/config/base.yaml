@@ -32,7 +32,7 @@ loss:
 collector:
   kind: single             # single, multi_sync, multi_async, distributed, ray
   num_workers: 2           # processes for multi_*, distributed and ray
-  num_envs: 1              # batched copies in each env (RiskToy only)
+  num_envs: 1              # copies stepped as one batched env in each process (RiskToy and the velocity tasks)
   frames_per_batch: 1000
   total_frames: 1000000
   backend: gloo            # distributed: gloo or nccl

@@ -52,6 +52,6 @@ def test_a_cost_entry_of_the_wrong_dtype_or_shape_is_refused():
         check_cost_spec(env, "penalty")
 
 
-def test_num_envs_is_for_the_toy_only():
-    with pytest.raises(ValueError, match="num_envs > 1 is for the batched RiskToy"):
-        make_env("HopperVelocity", num_envs=2)
+def test_num_envs_is_refused_for_safety_gymnasium_before_importing_it():
+    with pytest.raises(ValueError, match="num_envs > 1 is not available for SafetyCarGoal1"):
+        make_env("SafetyCarGoal1", num_envs=2)

@@ -66,3 +66,29 @@ def test_velocity_tasks_equal_safety_gymnasiums_own(name, task_id):
         if terminated:
             break
     assert len(costs) > 10
+
+
+def test_batched_copies_step_as_separately_seeded_envs_and_reset_on_their_own():
+    check_env_specs(make_env("HopperVelocity", num_envs=2, seed=0))
+    batched = make_env("HopperVelocity", num_envs=3, seed=4)
+    singles = [make_env("HopperVelocity", seed=4 + copy) for copy in range(3)]
+    torch.manual_seed(0)
+    # Strong random actions make the hopper fall within the rollout, so copies finish and restart on their own.
+    actions = torch.rand(3, 120, 3) * 2 - 1
+    batched_data = batched.rollout(120, _replay(actions), break_when_any_done=False)
+    assert batched_data.batch_size == (3, 120)
+    for copy, single in enumerate(singles):
+        single_data = single.rollout(120, _replay(actions[copy]), break_when_any_done=False)
+        for key in [("next", "observation"), ("next", "reward"), ("next", "cost"), ("next", "done"), "is_init"]:
+            torch.testing.assert_close(batched_data[copy][key], single_data[key], msg=f"copy {copy}, {key}")
+    assert batched_data["next", "done"].any() and batched_data["next", "cost"].any()
+
+
+def _replay(actions):
+    """A policy that plays ``actions`` ``[*batch, time, action]`` step by step."""
+    step = iter(actions.unbind(-2))
+
+    def policy(tensordict):
+        return tensordict.set("action", next(step))
+
+    return policy

@@ -30,6 +30,18 @@ def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
     assert (tmp_path / "run" / "checkpoints" / "latest").read_text() == f"{256:012d}"
 
 
+def test_gmm_ssac_trains_on_batched_hopper_copies(tmp_path):
+    summary = run(toy_config(tmp_path / "run", "env=HopperVelocity", "collector.num_envs=4", "eval.episodes=1"))
+    assert summary["frames"] == 256
+    frames, costs = read_scalar(tmp_path / "run", "train/episode_cost")
+    _, updates = read_scalar(tmp_path / "run", "train/updates")
+    assert updates[-1] == 3 * 16
+    # Random early actions make the hopper fall: episodes end in the batches, each costing at most its length.
+    assert len(costs) and ((costs >= 0) & (costs <= 256)).all()
+    state = torch.load(tmp_path / "run" / "checkpoints" / f"{256:012d}" / "state.pt", weights_only=False)
+    assert state["counters"]["frames"] == 256
+
+
 @pytest.mark.parametrize("kind", ["multi_sync", "multi_async", "distributed", "ray"])
 def test_each_collector_kind_trains_with_two_workers(kind, tmp_path):
     if kind == "ray":
@@ -67,6 +79,14 @@ def test_each_collector_kind_trains_with_two_workers(kind, tmp_path):
         (
             ["collector.kind=cluster", "optim.lr.actor=0"],
             ["collector.kind='cluster' is not one of", "optim.lr.actor=0 must be > 0"],
+        ),
+        (
+            ["env=SafetyCarGoal1", "collector.num_envs=2"],
+            ["collector.num_envs > 1 is not available for the Safety-Gymnasium tasks"],
+        ),
+        (
+            ["env=HopperVelocity", "collector.num_envs=3"],
+            ["collector.frames_per_batch=64 must split evenly over 1 worker(s) and collector.num_envs=3"],
         ),
     ],
 )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -125,9 +126,26 @@ def check_cost_spec(env: EnvBase, cost_key: NestedKey = "cost") -> None:
         )
 
 
-def _gym_env(task, device) -> EnvBase:
-    env = GymWrapper(task, device=device)
-    env.set_info_dict_reader(default_info_dict_reader(["cost"], spec={"cost": Unbounded((1,), dtype=torch.float32)}))
+def _velocity_env(name: str, info: EnvInfo, device, num_envs: int) -> EnvBase:
+    import gymnasium
+
+    from torchrl_scvar.envs.velocity import make_velocity_task
+
+    make_task = functools.partial(make_velocity_task, name, info.horizon)
+    # Copies step one after another in this process; without auto-reset TorchRL resets the finished ones itself
+    # (no per-copy reading of final observations, which costs more than the copies' own steps).
+    task = (
+        make_task()
+        if num_envs == 1
+        else gymnasium.vector.SyncVectorEnv(
+            [make_task] * num_envs, autoreset_mode=gymnasium.vector.AutoresetMode.DISABLED
+        )
+    )
+    batch_shape = () if num_envs == 1 else (num_envs,)
+    with set_gym_backend("gymnasium"):
+        env = GymWrapper(task, device=device)
+    cost_spec = Unbounded((*batch_shape, 1), dtype=torch.float32)
+    env.set_info_dict_reader(default_info_dict_reader(["cost"], spec={"cost": cost_spec}))
     return env
 
 
@@ -136,16 +154,13 @@ def _base_env(name: str, info: EnvInfo, device, num_envs: int) -> tuple[EnvBase,
         from torchrl_scvar.envs.risk_toy import RiskToyEnv
 
         return RiskToyEnv(num_envs, device=device), [StepCounter(max_steps=info.horizon)]
+    if info.family == "velocity":
+        return _velocity_env(name, info, device, num_envs), [DoubleToFloat(in_keys=["observation"])]
     if num_envs != 1:
         raise ValueError(
-            f"num_envs > 1 is for the batched RiskToy env; run {name} copies with a ParallelEnv or a collector."
+            f"num_envs > 1 is not available for {name}: safety-gymnasium's vector wrappers are broken on gymnasium "
+            "1.x; run copies in worker processes (collector.num_workers) instead."
         )
-    if info.family == "velocity":
-        from torchrl_scvar.envs.velocity import make_velocity_task
-
-        with set_gym_backend("gymnasium"):
-            env = _gym_env(make_velocity_task(name, info.horizon), device)
-        return env, [DoubleToFloat(in_keys=["observation"])]
     from torchrl.envs.libs.safety_gymnasium import SafetyGymnasiumWrapper
 
     from torchrl_scvar.envs._safety_gymnasium_compat import make_safety_gymnasium_task
@@ -179,7 +194,9 @@ def make_env(
             (these three need the optional safety-gymnasium stack) or ``RiskToy``.
         seed: seeds the environment.
         device: where its tensors live.
-        num_envs: copies stepped in one batch (``RiskToy`` only).
+        num_envs: copies stepped in one batch: ``RiskToy`` in one tensor op, the velocity tasks as a gymnasium
+            ``SyncVectorEnv`` in this process (batch size ``[num_envs]``, copy i seeded ``seed + i``); not
+            available for the Safety-Gymnasium tasks.
     """
     info = env_info(name)
     base, transforms = _base_env(name, info, device, num_envs)

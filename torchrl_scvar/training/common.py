@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import random
 import signal
+import sys
 import time
 from collections.abc import Mapping, Sequence
 from contextlib import contextmanager
@@ -26,7 +27,8 @@ __all__ = [
     "log_scalars",
     "prepare_run",
     "seed_everything",
-    "terminate_gracefully",
+    "safe_point",
+    "stop_at_safe_points",
     "trim_logs",
 ]
 
@@ -145,19 +147,38 @@ def log_scalars(logger, prefix: str, values: Mapping, step: int) -> None:
             logger.log_scalar(f"{prefix}/{key}", float(value), step=step)
 
 
+_stop_requests: list[int] = []
+
+
 @contextmanager
-def terminate_gracefully():
-    """SIGTERM raises KeyboardInterrupt inside the block, so that a run stopped by a scheduler checkpoints as on
-    Ctrl-C (kill -9 cannot be caught: the last checkpoint is what survives)."""
+def stop_at_safe_points():
+    """Within the block SIGINT (Ctrl-C) and SIGTERM (a scheduler's stop) do not raise where they land, which can be
+    the middle of an optimizer step or a replay-buffer write (or inside tensordict's ``to_module`` context, which
+    turns any exception raised in it into a RuntimeError): the first one is remembered, and :func:`safe_point`
+    raises KeyboardInterrupt at the next safe point (between gradient steps and between batches), so the run
+    checkpoints a consistent state. A second signal raises at once. (kill -9 cannot be caught: the last checkpoint
+    is what survives.)"""
 
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt
+    def request_stop(signum, frame):
+        if _stop_requests:
+            raise KeyboardInterrupt
+        _stop_requests.append(signum)
+        name = signal.Signals(signum).name
+        print(f"{name}: stopping at the next safe point (send it again to stop now).", file=sys.stderr)
 
-    previous = signal.signal(signal.SIGTERM, interrupt)
+    previous = {signum: signal.signal(signum, request_stop) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+        _stop_requests.clear()
+
+
+def safe_point() -> None:
+    """Raise KeyboardInterrupt if a stop was requested inside :func:`stop_at_safe_points`."""
+    if _stop_requests:
+        raise KeyboardInterrupt
 
 
 class ProgressBar:

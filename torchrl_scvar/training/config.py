@@ -101,8 +101,10 @@ def validate_config(config: Mapping, algorithms: Mapping, numbers: Mapping[str, 
             problems.append(f"collector.total_frames={frames} is smaller than collector.frames_per_batch={batch}")
         elif frames % batch:
             problems.append(f"collector.total_frames={frames} must be a multiple of collector.frames_per_batch={batch}")
-        if _get(config, "env") != "RiskToy" and envs != 1:
-            problems.append("collector.num_envs > 1 is for the batched RiskToy env; use collector.num_workers")
+        if ENVS[_get(config, "env")].family == "safety_gymnasium" and envs != 1:
+            problems.append(
+                "collector.num_envs > 1 is not available for the Safety-Gymnasium tasks; use collector.num_workers"
+            )
         per_worker = batch // (1 if kind == "single" else workers)
         if per_worker % envs or (kind != "single" and batch % workers):
             problems.append(

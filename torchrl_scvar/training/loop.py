@@ -24,8 +24,9 @@ from torchrl_scvar.training.common import (
     evaluate,
     log_scalars,
     prepare_run,
+    safe_point,
     seed_everything,
-    terminate_gracefully,
+    stop_at_safe_points,
     trim_logs,
 )
 from torchrl_scvar.training.config import validate_config
@@ -74,6 +75,7 @@ class LossAgent:
         self.updates = 0
 
     def step(self, batch):
+        safe_point()
         out = self.loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()
@@ -150,8 +152,9 @@ def run_training(config: DictConfig, run_dir: Path, resumed: bool, agent: Agent)
     evaluation: dict[str, float] = {}
     start, start_frames, interrupted = time.perf_counter(), counters["frames"], False
     try:
-        with terminate_gracefully():
+        with stop_at_safe_points():
             for data in collector:
+                safe_point()  # a stop requested during collection: the batch is dropped, not counted
                 counters["frames"] += data.numel()
                 frames = counters["frames"]
                 out = agent.process(data, frames)
@@ -175,6 +178,7 @@ def run_training(config: DictConfig, run_dir: Path, resumed: bool, agent: Agent)
                     cost=statistics.get("episode_cost"),
                     kappa=None if kappa is None else kappa.item(),
                 )
+                safe_point()
     except KeyboardInterrupt:
         interrupted = True
     finally:
