@@ -28,9 +28,12 @@ def median_ms(function: Callable[[], object], device: torch.device, repeats: int
     return statistics.median(times)
 
 
-def paired_ratios(updates: dict, reference: str, device: torch.device, rounds: int) -> None:
+def paired_ratios(
+    updates: dict, reference: str, device: torch.device, rounds: int, unit: str = "update"
+) -> dict[str, float]:
     """Print each case's median time and its median ratio to ``reference``, from rounds of a few calls of every case
-    in turn: the machine's slow spells hit all cases of a round alike, so per-round ratios are steadier than times."""
+    in turn: the machine's slow spells hit all cases of a round alike, so per-round ratios are steadier than times.
+    Returns the median times in ms."""
     times = {name: [] for name in updates}
     ratios = {name: [] for name in updates}
     for _ in range(rounds):
@@ -40,9 +43,10 @@ def paired_ratios(updates: dict, reference: str, device: torch.device, rounds: i
             ratios[name].append(elapsed / round_times[reference])
     for name in updates:
         print(
-            f"{name:14s} {statistics.median(times[name]):7.2f} ms/update   "
+            f"{name:14s} {statistics.median(times[name]):7.2f} ms/{unit}   "
             f"{statistics.median(ratios[name]):5.2f}x {reference} (median of {rounds} paired rounds)"
         )
+    return {name: statistics.median(values) for name, values in times.items()}
 
 
 def describe_machine(device: torch.device) -> str:

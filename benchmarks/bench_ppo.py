@@ -1,8 +1,10 @@
 """Per-update time of GMM-SPPO against PPO-Lag (and PPO) on one minibatch and 256x256 networks, measured in one run.
 Goal on 2 CPU cores: GMM-SPPO at most 1.25x PPO-Lag at K = 4. An update is one minibatch step: the loss, backward,
-an Adam step and the cost critic's soft target update.
+an Adam step and the cost critic's soft target update. Also measured: ``compute_advantages`` on the whole collected
+batch (GAE, cost GAE and the cost critic's targets, once per batch), and the per-batch total with the recipe's
+epochs and minibatches.
 
-    python -m benchmarks.bench_ppo [--minibatch 64] [--device cuda]
+    python -m benchmarks.bench_ppo [--minibatch 64] [--batch 2048] [--epochs 10] [--device cuda]
 """
 
 from __future__ import annotations
@@ -22,7 +24,9 @@ from torchrl_scvar.utils import configure_cpu_allocator
 OBSERVATION_DIM, ACTION_DIM = 11, 3
 
 
-def make_ppo_update(algorithm: str, device: torch.device, minibatch: int, **kwargs):
+def make_ppo_case(algorithm: str, device: torch.device, batch_size: int, minibatch: int, **kwargs):
+    """``(update, advantages)`` closures: one minibatch update, and ``compute_advantages`` on the whole batch (one
+    trajectory of ``batch_size`` random steps)."""
     spec = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
     actor = make_actor(OBSERVATION_DIM, spec, return_log_prob=True)
     loss = make_safe_ppo_loss(
@@ -33,49 +37,71 @@ def make_ppo_update(algorithm: str, device: torch.device, minibatch: int, **kwar
     generator = torch.Generator().manual_seed(0)
     batch = TensorDict(
         {
-            "observation": torch.randn(minibatch, OBSERVATION_DIM, generator=generator),
-            "action": torch.rand(minibatch, ACTION_DIM, generator=generator) * 2 - 1,
-            "action_log_prob": -torch.rand(minibatch, generator=generator),
-            "advantage": torch.randn(minibatch, 1, generator=generator),
-            "cost_advantage": torch.randn(minibatch, 1, generator=generator),
-            "value_target": torch.randn(minibatch, 1, generator=generator),
-            "is_init": torch.zeros(minibatch, 1, dtype=torch.bool),
+            "observation": torch.randn(batch_size, OBSERVATION_DIM, generator=generator),
+            "action": torch.rand(batch_size, ACTION_DIM, generator=generator) * 2 - 1,
+            "action_log_prob": -torch.rand(batch_size, generator=generator),
+            "is_init": torch.zeros(batch_size, 1, dtype=torch.bool),
             "next": {
-                "observation": torch.randn(minibatch, OBSERVATION_DIM, generator=generator),
-                "reward": torch.randn(minibatch, 1, generator=generator),
-                "cost": (torch.rand(minibatch, 1, generator=generator) < 0.3).float(),
-                "done": torch.zeros(minibatch, 1, dtype=torch.bool),
-                "terminated": torch.zeros(minibatch, 1, dtype=torch.bool),
+                "observation": torch.randn(batch_size, OBSERVATION_DIM, generator=generator),
+                "reward": torch.randn(batch_size, 1, generator=generator),
+                "cost": (torch.rand(batch_size, 1, generator=generator) < 0.3).float(),
+                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
             },
         },
-        [minibatch],
+        [batch_size],
         device=device,
     )
 
+    def advantages() -> None:
+        loss.compute_advantages(batch)
+
+    advantages()
+    sample = batch[:minibatch]
+
     def update() -> None:
-        out = loss(batch)
+        out = loss(sample)
         optimizer.zero_grad(set_to_none=True)
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimizer.step()
         if updater is not None:
             updater.step()
 
-    return update
+    return update, advantages
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--minibatch", type=int, default=64)
+    parser.add_argument("--batch", type=int, default=2048)
+    parser.add_argument("--epochs", type=int, default=10)
     parser.add_argument("--rounds", type=int, default=40)
     args = parser.parse_args()
     device = torch.device(args.device)
     print(
-        f"# {describe_machine(device)}; glibc allocator tuned: {configure_cpu_allocator()}; minibatch {args.minibatch}"
+        f"# {describe_machine(device)}; glibc allocator tuned: {configure_cpu_allocator()}; minibatch "
+        f"{args.minibatch}, batch {args.batch}, {args.epochs} epochs"
     )
     cases = {"ppo": {}, "ppo_lag": {}, "gmm_sppo K=4": {"num_components": 4}, "gmm_sppo K=8": {"num_components": 8}}
-    updates = {name: make_ppo_update(name.split()[0], device, args.minibatch, **kw) for name, kw in cases.items()}
-    paired_ratios(updates, "ppo_lag", device, args.rounds)
+    closures = {
+        name: make_ppo_case(name.split()[0], device, args.batch, args.minibatch, **kw) for name, kw in cases.items()
+    }
+    print("one minibatch update:")
+    updates = paired_ratios({name: update for name, (update, _) in closures.items()}, "ppo_lag", device, args.rounds)
+    print("compute_advantages on the whole batch:")
+    advantages = paired_ratios(
+        {name: advantage for name, (_, advantage) in closures.items()},
+        "ppo_lag",
+        device,
+        max(args.rounds // 4, 5),
+        unit="batch",
+    )
+    updates_per_batch = args.epochs * -(-args.batch // args.minibatch)
+    print(f"per batch ({updates_per_batch} updates and one compute_advantages):")
+    totals = {name: updates_per_batch * updates[name] + advantages[name] for name in cases}
+    for name, total in totals.items():
+        print(f"{name:14s} {total / 1e3:7.2f} s/batch      {total / totals['ppo_lag']:5.2f}x ppo_lag")
 
 
 if __name__ == "__main__":

@@ -90,6 +90,37 @@ def test_cost_advantage_is_gae_over_the_cost_with_the_risk_value():
     torch.testing.assert_close(data["cost_advantage"], expected)
 
 
+@pytest.mark.parametrize("algorithm", ["ppo_lag", "gmm_sppo"])
+def test_the_cost_critic_regresses_on_targets_fixed_once_per_batch(algorithm):
+    loss = make_loss(algorithm)
+    constraint = loss.constraint
+    data = collected_batch(loss.actor_network)
+    torch.manual_seed(3)
+    data = loss.compute_advantages(data)
+    with torch.no_grad():
+        prediction = constraint.predict(data)
+        torch.manual_seed(3)
+        expected = constraint.cost_critic_target(data, prediction)
+    stored = data["cost_target"]
+    assert len(stored.keys()) == len(expected)
+    for index, part in enumerate(expected):
+        torch.testing.assert_close(stored[str(index)], part)
+    if algorithm == "ppo_lag":  # TD(0) from the target critic at s'
+        with torch.no_grad():
+            next_value = constraint._critic_output(data["next"], constraint.target_cost_critic_network_params)
+        live = (~data["next", "terminated"]).float()
+        torch.testing.assert_close(stored["0"], data["next", "cost"] + 0.99 * live * next_value.get("cost_value"))
+    # The epochs move the critic; each minibatch regresses on the stored targets, not on fresh ones.
+    minibatch = data.reshape(-1)[:32]
+    with torch.no_grad():
+        for parameter in constraint.cost_critic_network_params.values(True, True):
+            parameter.add_(0.1)
+    stored_target = tuple(minibatch["cost_target"][str(index)] for index in range(len(expected)))
+    torch.testing.assert_close(
+        loss(minibatch)["loss_cost_critic"], constraint.cost_critic_loss(minibatch, target=stored_target).mean()
+    )
+
+
 @pytest.mark.parametrize("signal", ["states", "initial", "episode_cost"])
 def test_kappa_rises_above_the_limit_and_falls_below_it(signal):
     for threshold, direction in ((0.0, +1), (1e6, -1)):

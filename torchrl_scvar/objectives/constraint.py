@@ -188,10 +188,10 @@ class CostConstraint(LossModule):
         """The critic's raw output at the tensordict's (observation, action), with gradient to its parameters."""
         return self._critic_output(tensordict, self.cost_critic_network_params)
 
-    def cost_critic_loss(self, tensordict: TensorDictBase, prediction: TensorDictBase | None = None) -> Tensor:
-        """Per-sample loss of the cost critic ``[*batch]``; an (s, a) critic needs the next action at
-        ``("next", action)``, a state critic (PPO) only the next state.
-        ``prediction``: the output of :meth:`predict` on the same batch, if already computed."""
+    def cost_critic_target(self, tensordict: TensorDictBase, prediction: TensorDictBase) -> tuple[Tensor, ...]:
+        """The critic kind's regression target (detached, each ``[*batch, n]``), bootstrapped from the target critic
+        at the next step; an (s, a) critic needs the next action at ``("next", action)``, a state critic (PPO) only
+        the next state. ``prediction``: the output of :meth:`predict` on the same batch."""
         keys = self.tensor_keys
         next_tensordict = tensordict.get("next")
         reads_action = keys.action in self.cost_critic_network.in_keys
@@ -205,11 +205,23 @@ class CostConstraint(LossModule):
         terminated = check_batch_entry(
             tensordict.get(("next", keys.terminated)), f"('next', {keys.terminated!r})", batch_shape
         ).bool()
-        if prediction is None:
-            prediction = self.predict(tensordict)
         with torch.no_grad():
             bootstrap = self._critic_output(next_tensordict, self.target_cost_critic_network_params)
-        return self.cost_critic.regression_loss(prediction, bootstrap, cost, terminated, self.gamma)
+            return self.cost_critic.regression_target(prediction.detach(), bootstrap, cost, terminated, self.gamma)
+
+    def cost_critic_loss(
+        self,
+        tensordict: TensorDictBase,
+        prediction: TensorDictBase | None = None,
+        target: tuple[Tensor, ...] | None = None,
+    ) -> Tensor:
+        """Per-sample loss of the cost critic ``[*batch]``. ``prediction``: the output of :meth:`predict` on the
+        same batch, if already computed; ``target``: its :meth:`cost_critic_target`, if already computed."""
+        if prediction is None:
+            prediction = self.predict(tensordict)
+        if target is None:
+            target = self.cost_critic_target(tensordict, prediction)
+        return self.cost_critic.regression_loss(prediction, target)
 
     # --- the dual ------------------------------------------------------------------------------------------------
 

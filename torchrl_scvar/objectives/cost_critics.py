@@ -71,17 +71,22 @@ class CostCritic:
         """The predicted cost-return distribution, ``(loc, scale, weight)`` ``[*batch, K]``."""
         raise NotImplementedError
 
-    def regression_loss(
+    def regression_target(
         self, prediction: TensorDictBase, bootstrap: TensorDictBase, cost: Tensor, terminated: Tensor, gamma: float
-    ) -> Tensor:
-        """Per-sample training loss ``[*batch]``.
+    ) -> tuple[Tensor, ...]:
+        """What the network regresses on: detached tensors, each ``[*batch, n]``.
 
         Args:
-            prediction: the network's output at (s, a), with gradient.
+            prediction: the network's output at (s, a) (detached here; some targets start from it).
             bootstrap: the target network's output at (s', a'), a' from the current policy.
             cost, terminated: ``[*batch, 1]``; a time-limit truncation is not terminal.
             gamma: the cost discount.
         """
+        raise NotImplementedError
+
+    def regression_loss(self, prediction: TensorDictBase, target: tuple[Tensor, ...]) -> Tensor:
+        """Per-sample training loss ``[*batch]`` of the network's output at (s, a), with gradient, against
+        :meth:`regression_target`."""
         raise NotImplementedError
 
 
@@ -96,9 +101,11 @@ class ScalarCostCritic(CostCritic):
         value = output.get(self.out_keys[0])
         return value, value.new_zeros(value.shape), value.new_ones(value.shape)
 
-    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
-        target = _td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0]))
-        return 0.5 * (prediction.get(self.out_keys[0]) - target.detach()).square().squeeze(-1)
+    def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
+        return (_td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0])).detach(),)
+
+    def regression_loss(self, prediction, target):
+        return 0.5 * (prediction.get(self.out_keys[0]) - target[0]).square().squeeze(-1)
 
 
 class GaussianCostCritic(CostCritic):
@@ -119,8 +126,7 @@ class GaussianCostCritic(CostCritic):
         variance = output.get(self.out_keys[1]).clamp(*_VARIANCE_RANGE)
         return mean, variance.sqrt(), mean.new_ones(mean.shape)
 
-    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
-        mean, variance = (prediction.get(key) for key in self.out_keys)
+    def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
         next_mean, next_variance = (bootstrap.get(key).detach() for key in self.out_keys)
         live = (~terminated).to(cost.dtype)
         mean_target = cost + gamma * live * next_mean
@@ -128,8 +134,13 @@ class GaussianCostCritic(CostCritic):
             cost.square()
             + 2 * gamma * live * cost * next_mean
             + gamma**2 * live * (next_variance.clamp(*_VARIANCE_RANGE) + next_mean.square())
-            - mean.detach().square()
+            - prediction.get(self.out_keys[0]).detach().square()
         ).clamp(*_VARIANCE_RANGE)
+        return mean_target, variance_target
+
+    def regression_loss(self, prediction, target):
+        mean, variance = (prediction.get(key) for key in self.out_keys)
+        mean_target, variance_target = target
         variance = variance.clamp(*_VARIANCE_RANGE)
         mean_loss = 0.5 * (mean - mean_target).square()
         variance_loss = 0.5 * (variance + variance_target - 2 * (variance * variance_target).sqrt())
@@ -151,9 +162,13 @@ class EnsembleCostCritic(CostCritic):
         members = output.get(self.out_keys[0]).squeeze(-1).movedim(0, -1)
         return members, members.new_zeros(members.shape), members.new_full(members.shape, 1 / self.num_members)
 
-    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
-        target = _td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0]))
-        return 0.5 * (prediction.get(self.out_keys[0]) - target.detach()).square().squeeze(-1).mean(0)
+    def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
+        members = bootstrap.get(self.out_keys[0]).squeeze(-1).movedim(0, -1)  # [E, *batch, 1] -> [*batch, E]
+        return (_td_target(cost, terminated, gamma, members).detach(),)
+
+    def regression_loss(self, prediction, target):
+        members = prediction.get(self.out_keys[0]).squeeze(-1).movedim(0, -1)
+        return 0.5 * (members - target[0]).square().mean(-1)
 
 
 class GMMCostCritic(CostCritic):
@@ -224,9 +239,9 @@ class GMMCostCritic(CostCritic):
             )
         return loc, scale, weight
 
-    def regression_loss(self, prediction, bootstrap, cost, terminated, gamma):
+    def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
         loc, scale, weight = self.mixture(prediction)
-        target = bellman_em_target(
+        return bellman_em_target(
             loc.detach(),
             scale.detach(),
             weight.detach(),
@@ -240,6 +255,9 @@ class GMMCostCritic(CostCritic):
             method=self.method,
             min_scale=self.min_scale,
         )
+
+    def regression_loss(self, prediction, target):
+        loc, scale, weight = self.mixture(prediction)
         if self.regression == "parameters":
             return sum((value - goal).square() for value, goal in zip((loc, scale, weight), target, strict=True)).sum(
                 -1

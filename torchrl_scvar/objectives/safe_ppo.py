@@ -14,6 +14,14 @@ size does not grow with kappa), and kappa >= 0 learns from ``kappa * (d - risk)`
   distribution only;
 - ``"episode_cost"``: the mean undiscounted cost of the episodes that end in the batch against D (OmniSafe's
   PPO-Lag; it ignores the critic's risk).
+
+How the cost critic is fitted. As PPO fits its value network to targets computed once per collected batch
+(``value_target``), :meth:`SafePPOLoss.compute_advantages` computes the cost critic's regression targets once per
+batch, from the critic and its target copy as they stand then: for GMM-SPPO the Bellman-EM mixture (the target
+critic's mixture at s', Bellman-mapped, blended with the current one at s, one EM step from the current one), for
+PPO-Lag the TD(0) value, for CVaR-PPO WC-SAC's mean and variance targets. The epochs then regress on them
+minibatch by minibatch, in either regression mode of the GMM critic. This costs one Bellman-EM pass per batch
+instead of one per minibatch (a fixed ~1.5 ms each on CPU, 20% of a 64-sample PPO update).
 """
 
 from __future__ import annotations
@@ -21,7 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor
@@ -56,10 +64,11 @@ class SafePPOLoss(ClipPPOLoss):
 
     @dataclass
     class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
-        """``ClipPPOLoss``'s keys, and ``cost_advantage`` (written by :meth:`compute_advantages`), ``is_init`` (first
-        steps) and ``episode_cost`` (read under ``"next"``)."""
+        """``ClipPPOLoss``'s keys, and ``cost_advantage`` and ``cost_target`` (written by :meth:`compute_advantages`),
+        ``is_init`` (first steps) and ``episode_cost`` (read under ``"next"``)."""
 
         cost_advantage: NestedKey = "cost_advantage"
+        cost_target: NestedKey = "cost_target"
         is_init: NestedKey = "is_init"
         episode_cost: NestedKey = "episode_cost"
 
@@ -96,7 +105,8 @@ class SafePPOLoss(ClipPPOLoss):
     @torch.no_grad()
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``advantage`` and ``value_target`` (PPO's GAE) and, with a constraint, ``cost_advantage`` (GAE over
-        the cost with the risk value) into ``tensordict`` ``[*batch, time]``; returns it."""
+        the cost with the risk value) and ``cost_target`` (the cost critic's regression target) into ``tensordict``
+        ``[*batch, time]``; returns it."""
         self.value_estimator(
             tensordict,
             params=self._cached_critic_network_params_detached,
@@ -106,8 +116,14 @@ class SafePPOLoss(ClipPPOLoss):
             return tensordict
         constraint = self.constraint
         with validation(False):
-            risk = constraint.risk_of(tensordict).unsqueeze(-1)
+            prediction = constraint.predict(tensordict)
+            risk = constraint.risk(*constraint.cost_critic.mixture(prediction)).unsqueeze(-1)
             next_risk = constraint.risk_of(tensordict.get("next")).unsqueeze(-1)
+            target = constraint.cost_critic_target(tensordict, prediction)
+        tensordict.set(
+            self.tensor_keys.cost_target,
+            TensorDict({str(index): part for index, part in enumerate(target)}, batch_size=tensordict.batch_size),
+        )
         keys = constraint.tensor_keys
         advantage, _ = generalized_advantage_estimate(
             constraint.gamma,
@@ -136,8 +152,12 @@ class SafePPOLoss(ClipPPOLoss):
         if self.constraint is None:
             return super().forward(tensordict)
         constraint = self.constraint
-        if self.tensor_keys.cost_advantage not in tensordict.keys(include_nested=True):
-            raise KeyError("no cost advantage in the batch: call loss.compute_advantages(batch) before the epochs.")
+        present = tensordict.keys(include_nested=True)
+        if self.tensor_keys.cost_advantage not in present or self.tensor_keys.cost_target not in present:
+            raise KeyError(
+                "no cost advantage or cost-critic target in the batch: call loss.compute_advantages(batch) before "
+                "the epochs."
+            )
         kappa = constraint.lagrange().detach()
         penalised = tensordict.clone(False)
         advantage = tensordict.get(self.tensor_keys.advantage) - kappa * tensordict.get(self.tensor_keys.cost_advantage)
@@ -145,7 +165,9 @@ class SafePPOLoss(ClipPPOLoss):
         # PPO's own terms first, in ClipPPOLoss's order (and random draws): with kappa = 0 they equal ClipPPOLoss's.
         out = super().forward(penalised)
         prediction = constraint.predict(tensordict)
-        loss_cost_critic = constraint.cost_critic_loss(tensordict, prediction).mean()
+        stored = tensordict.get(self.tensor_keys.cost_target)
+        target = tuple(stored.get(str(index)) for index in range(len(stored.keys())))
+        loss_cost_critic = constraint.cost_critic_loss(tensordict, prediction, target).mean()
         with torch.no_grad():
             mixture = constraint.cost_critic.mixture(prediction.detach())
             risk = constraint.risk(*mixture)
