@@ -55,6 +55,34 @@ def describe_machine(device: torch.device) -> str:
     return f"CPU with {torch.get_num_threads()} threads, torch {torch.__version__}"
 
 
+def random_transitions(
+    batch_size: int,
+    observation_dim: int,
+    action_dim: int,
+    device: torch.device,
+    generator: torch.Generator | None = None,
+):
+    """A fixed batch of random transitions ``[batch_size]`` with a cost (30% of steps cost 1), none terminal."""
+    from tensordict import TensorDict
+
+    generator = generator if generator is not None else torch.Generator().manual_seed(0)
+    return TensorDict(
+        {
+            "observation": torch.randn(batch_size, observation_dim, generator=generator),
+            "action": torch.rand(batch_size, action_dim, generator=generator) * 2 - 1,
+            "next": {
+                "observation": torch.randn(batch_size, observation_dim, generator=generator),
+                "reward": torch.randn(batch_size, 1, generator=generator),
+                "cost": (torch.rand(batch_size, 1, generator=generator) < 0.3).float(),
+                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
+                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
+            },
+        },
+        [batch_size],
+        device=device,
+    )
+
+
 def make_sac_update(
     algorithm: str,
     device: torch.device,
@@ -66,7 +94,6 @@ def make_sac_update(
 ):
     """One full update of a preset (loss, backward, Adam step, soft target update) on a fixed random batch, as a
     closure. Hopper-sized by default (11-dim observations, 3-dim actions)."""
-    from tensordict import TensorDict
     from torchrl.data import Bounded
     from torchrl.objectives import SoftUpdate
 
@@ -87,22 +114,7 @@ def make_sac_update(
     ).to(device)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     updater = SoftUpdate(loss, tau=0.005)
-    generator = torch.Generator().manual_seed(0)
-    batch = TensorDict(
-        {
-            "observation": torch.randn(batch_size, observation_dim, generator=generator),
-            "action": torch.rand(batch_size, action_dim, generator=generator) * 2 - 1,
-            "next": {
-                "observation": torch.randn(batch_size, observation_dim, generator=generator),
-                "reward": torch.randn(batch_size, 1, generator=generator),
-                "cost": (torch.rand(batch_size, 1, generator=generator) < 0.3).float(),
-                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
-                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
-            },
-        },
-        [batch_size],
-        device=device,
-    )
+    batch = random_transitions(batch_size, observation_dim, action_dim, device)
 
     def update() -> None:
         out = loss(batch.clone(False))

@@ -12,11 +12,10 @@ from __future__ import annotations
 import argparse
 
 import torch
-from tensordict import TensorDict
 from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
-from benchmarks._timing import describe_machine, paired_ratios
+from benchmarks._timing import describe_machine, paired_ratios, random_transitions
 from torchrl_scvar.modules import make_actor, make_value
 from torchrl_scvar.objectives import make_safe_ppo_loss
 from torchrl_scvar.utils import configure_cpu_allocator
@@ -35,23 +34,9 @@ def make_ppo_case(algorithm: str, device: torch.device, batch_size: int, minibat
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     updater = SoftUpdate(loss, tau=0.05) if loss.constraint is not None else None
     generator = torch.Generator().manual_seed(0)
-    batch = TensorDict(
-        {
-            "observation": torch.randn(batch_size, OBSERVATION_DIM, generator=generator),
-            "action": torch.rand(batch_size, ACTION_DIM, generator=generator) * 2 - 1,
-            "action_log_prob": -torch.rand(batch_size, generator=generator),
-            "is_init": torch.zeros(batch_size, 1, dtype=torch.bool),
-            "next": {
-                "observation": torch.randn(batch_size, OBSERVATION_DIM, generator=generator),
-                "reward": torch.randn(batch_size, 1, generator=generator),
-                "cost": (torch.rand(batch_size, 1, generator=generator) < 0.3).float(),
-                "done": torch.zeros(batch_size, 1, dtype=torch.bool),
-                "terminated": torch.zeros(batch_size, 1, dtype=torch.bool),
-            },
-        },
-        [batch_size],
-        device=device,
-    )
+    batch = random_transitions(batch_size, OBSERVATION_DIM, ACTION_DIM, device, generator)
+    batch.set("action_log_prob", -torch.rand(batch_size, generator=generator).to(device))
+    batch.set("is_init", torch.zeros(batch_size, 1, dtype=torch.bool, device=device))
 
     def advantages() -> None:
         loss.compute_advantages(batch)
