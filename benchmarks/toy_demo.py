@@ -1,5 +1,6 @@
 """The first result a user sees: GMM-SSAC, SAC-Lag and WC-SAC on the risk toy CMDP, three seeds each (minutes on a
-CPU), and GMM-SSAC with the weight floor of ERRATA 4 (ours, not the paper's). Reports which route each run's final
+CPU), and three variants of ours, not the paper's: GMM-SSAC with the weight floor of ERRATA 4, GMM-SSAC with the
+"moments" regression of ERRATA 6, WC-SAC without its damping term. Reports which route each run's final
 policy takes and how often its episodes end in the catastrophe, writes docs/toy_demo.md (table) and
 docs/images/toy_demo_*.png (curves), from runs under runs/toy_demo/.
 
@@ -36,6 +37,7 @@ VARIANTS = (
     ("wcsac", "wcsac", ()),
     ("gmm_ssac, weight floor 0.01", "gmm_ssac", ("loss.weight_floor=0.01",)),
     ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",)),
+    ("gmm_ssac, moments regression", "gmm_ssac", ("loss.regression=moments",)),
 )
 
 
