@@ -38,8 +38,13 @@ def test_workers_act_with_fresh_weights(kind, tmp_path):
                 collector.update_policy_weights_()
     finally:
         collector.shutdown()
-    assert seen[0] == [0.25]
-    # Synchronous kinds act with the new weights from the next batch on; the asynchronous one may still hand over
-    # the batch each of its two workers had in flight (measured: one stale, one half-and-half).
-    fresh = seen[2:] if kind != "multi_async" else seen[4:]
-    assert all(values == [-0.5] for values in fresh), seen
+    assert seen[0] == [0.25] and len(seen) == 6
+    after = seen[2:]
+    if kind != "multi_async":
+        # Synchronous kinds act with the new weights from the next batch on.
+        assert all(values == [-0.5] for values in after), seen
+    else:
+        # Each of the two workers may still hand over the one batch it had begun before the update (stale or
+        # half-and-half), and under load a slow worker's may come after the other's fresh ones; all others are fresh.
+        assert all(set(values) <= {0.25, -0.5} for values in after), seen
+        assert sum(values != [-0.5] for values in after) <= 2, seen

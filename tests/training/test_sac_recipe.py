@@ -136,20 +136,28 @@ def test_kill_and_resume_reaches_the_frame_budget_exactly(tmp_path):
     assert state["counters"]["frames"] == 1024
 
 
-def test_ctrl_c_writes_a_checkpoint(tmp_path):
+@pytest.mark.parametrize("kind", ["single", "multi_sync"])
+def test_ctrl_c_writes_a_checkpoint(tmp_path, kind):
     run_dir = tmp_path / "run"
     process = subprocess.Popen(
         recipe_command(
-            run_dir, "collector.total_frames=102400", "checkpoint.interval_frames=102400", "eval.interval_frames=102400"
+            run_dir,
+            "collector.total_frames=102400",
+            "checkpoint.interval_frames=102400",
+            "eval.interval_frames=102400",
+            f"collector.kind={kind}",
+            "collector.num_workers=2",
         ),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     logs = run_dir / "logs" / "train" / "scalars" / "train" / "updates.csv"
     deadline = time.time() + 120
     while time.time() < deadline and not (logs.is_file() and len(logs.read_text().splitlines()) >= 3):
         time.sleep(0.05)
-    process.send_signal(signal.SIGINT)
+    # A terminal's Ctrl-C reaches the whole process group, collector workers included.
+    os.killpg(process.pid, signal.SIGINT)
     assert process.wait(timeout=120) == 0
     saved = int((run_dir / "checkpoints" / "latest").read_text())
     assert 192 <= saved < 102400

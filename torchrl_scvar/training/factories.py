@@ -5,8 +5,11 @@ Each takes the recipe configuration (see ``recipes/config/``) and returns TorchR
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+import signal
+import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -14,6 +17,7 @@ import torch
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
+from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_scvar.envs import env_info, make_env
 from torchrl_scvar.risk import discounted_threshold
@@ -96,26 +100,58 @@ def make_collector(config: Mapping, policy, *, total_frames: int, init_random_fr
     ``ray.init`` unless ``collector.ray_address`` names a cluster).
 
     Weights: the learner calls ``collector.update_policy_weights_()`` after each batch of updates; the
-    single-process collector acts with the learner's module itself, the others receive a copy of its weights.
+    single-process collector acts with the learner's module itself, the others receive a copy of its weights then
+    (``multi_*``: TorchRL's shared-memory scheme with ``atomic=True``, so a worker never acts with a half-written
+    update). Worker processes ignore SIGINT: a terminal's Ctrl-C stops the learner at a safe point, which then shuts
+    them down.
     """
     collector_config = config["collector"]
-    kind, workers = collector_config["kind"], collector_config["num_workers"]
+    kind = collector_config["kind"]
     common = dict(
         frames_per_batch=collector_config["frames_per_batch"],
         total_frames=total_frames,
         init_random_frames=init_random_frames,
     )
-    factory = make_env_factory(config)
     if kind == "single":
-        collector = Collector(factory, policy, **common, device=config["device"])
-    elif kind in ("multi_sync", "multi_async"):
+        collector = Collector(make_env_factory(config), policy, **common, device=config["device"])
+    else:
+        with _workers_ignore_sigint():
+            collector = _worker_collector(config, policy, common)
+    if kind in ("single", "multi_sync", "multi_async"):
+        collector.set_seed(config["seed"])
+    return collector
+
+
+@contextlib.contextmanager
+def _workers_ignore_sigint():
+    """Processes started inside inherit SIGINT ignored (CPython installs its KeyboardInterrupt handler only where
+    SIGINT is not ignored). A terminal's Ctrl-C goes to the whole process group: without this the workers die at
+    once and the learner fails on a dead worker before it can checkpoint; with it only the learner hears it, stops
+    at a safe point and shuts the workers down."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _worker_collector(config: Mapping, policy, common: dict):
+    collector_config = config["collector"]
+    kind, workers = collector_config["kind"], collector_config["num_workers"]
+    if kind in ("multi_sync", "multi_async"):
         factories = [make_env_factory(config, seed_offset=i) for i in range(workers)]
         cls = MultiSyncCollector if kind == "multi_sync" else MultiAsyncCollector
-        collector = cls(factories, policy, **common, device=config["device"])
-    elif kind == "distributed":
+        # Workers keep their own copy of the weights, replaced whole on update_policy_weights_(): with the default
+        # (shared in place) a worker can act with half of an optimizer step applied.
+        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+        return cls(factories, policy, **common, device=config["device"], weight_sync_schemes=schemes)
+    if kind == "distributed":
         from torchrl.collectors.distributed import DistributedCollector
 
-        collector = DistributedCollector(
+        return DistributedCollector(
             [make_env_factory(config, seed_offset=i) for i in range(workers)],
             policy,
             **common,
@@ -124,22 +160,18 @@ def make_collector(config: Mapping, policy, *, total_frames: int, init_random_fr
             launcher=collector_config["launcher"],
             tcp_port=collector_config["tcp_port"],
         )
-    else:
-        from torchrl.collectors.distributed import RayCollector
+    from torchrl.collectors.distributed import RayCollector
 
-        address = collector_config["ray_address"]
-        collector = RayCollector(
-            [make_env_factory(config, seed_offset=i) for i in range(workers)],
-            policy,
-            **common,
-            sync=True,
-            ray_init_config={"address": address}
-            if address
-            else {"num_cpus": max(workers, 1) + 1, "include_dashboard": False},
-        )
-    if kind in ("single", "multi_sync", "multi_async"):
-        collector.set_seed(config["seed"])
-    return collector
+    address = collector_config["ray_address"]
+    return RayCollector(
+        [make_env_factory(config, seed_offset=i) for i in range(workers)],
+        policy,
+        **common,
+        sync=True,
+        ray_init_config={"address": address}
+        if address
+        else {"num_cpus": max(workers, 1) + 1, "include_dashboard": False},
+    )
 
 
 def make_replay_buffer(config: Mapping, run_dir: str | os.PathLike) -> TensorDictReplayBuffer:
