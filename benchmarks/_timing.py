@@ -98,7 +98,7 @@ def make_sac_update(
     from torchrl.objectives import SoftUpdate
 
     from torchrl_scvar.modules import make_actor, make_qvalue
-    from torchrl_scvar.objectives import ALGORITHMS, make_safe_sac_loss
+    from torchrl_scvar.objectives import ALGORITHMS, ConstraintOptions, make_safe_sac_loss
 
     spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
     actor = make_actor(observation_dim, spec, hidden, risk_level_head=ALGORITHMS[algorithm].adaptive_risk_level)
@@ -109,8 +109,7 @@ def make_sac_update(
         observation_dim=observation_dim,
         action_dim=action_dim,
         threshold=2.5,
-        hidden=hidden,
-        **loss_kwargs,
+        options=ConstraintOptions(hidden=hidden, **loss_kwargs),
     ).to(device)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     updater = SoftUpdate(loss, tau=0.005)

@@ -20,8 +20,8 @@ from torchrl.envs.utils import RandomPolicy
 
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.envs.velocity import make_velocity_task
-from torchrl_scvar.plot import read_scalar
 from torchrl_scvar.training.factories import make_collector
+from torchrl_scvar.training.plot import read_scalar
 
 RECIPES = __import__("pathlib").Path(__file__).resolve().parents[1] / "recipes"
 
@@ -86,7 +86,7 @@ def collector_frames_per_second(kind: str, frames: int, num_envs: int = 1) -> fl
 
 
 def training_frames_per_second(frames: int) -> float:
-    from torchrl_scvar.training.sac import run
+    from recipes.sac_scvar import train as run
 
     with tempfile.TemporaryDirectory() as run_dir:
         run(

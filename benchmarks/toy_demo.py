@@ -1,8 +1,8 @@
 """The first result a user sees: GMM-SSAC, SAC-Lag and WC-SAC on the risk toy CMDP, three seeds each (minutes on a
-CPU), and three variants of ours, not the paper's: GMM-SSAC with the weight floor of ERRATA 4, GMM-SSAC with the
-"moments" regression of ERRATA 6, WC-SAC without its damping term. Reports which route each run's final
-policy takes and how often its episodes end in the catastrophe, writes docs/toy_demo.md (table) and
-docs/images/toy_demo_*.png (curves), from runs under runs/toy_demo/.
+CPU), and three variants of ours, not the paper's: GMM-SSAC with the weight floor of docs/paper_errata.md §4,
+GMM-SSAC with the "moments" regression of docs/paper_errata.md §6, WC-SAC without its damping term. Reports which
+route each run's final policy takes and how often its episodes end in the catastrophe, writes docs/toy_demo.md
+(table) and docs/images/toy_demo_*.png (curves), from runs under runs/toy_demo/.
 
     python -m benchmarks.toy_demo [--seeds 3] [--frames 16384] [--reuse]
 
@@ -23,11 +23,13 @@ from omegaconf import OmegaConf, open_dict
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from recipes.sac_scvar import train as run
 from torchrl_scvar.envs import RiskToyEnv, make_env
-from torchrl_scvar.plot import main as plot_main
-from torchrl_scvar.plot import read_scalar
 from torchrl_scvar.training.checkpoint import Checkpointer
-from torchrl_scvar.training.sac import make_sac_agent, run
+from torchrl_scvar.training.config import resolve_settings
+from torchrl_scvar.training.factories import make_sac_loss
+from torchrl_scvar.training.plot import main as plot_main
+from torchrl_scvar.training.plot import read_scalar
 
 ROOT = Path(__file__).resolve().parents[1]
 # (label, preset, extra overrides)
@@ -74,7 +76,7 @@ def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=())
 def route_of(run_dir: Path) -> str:
     """The route the run's final deterministic policy takes at the junction."""
     config = OmegaConf.load(run_dir / "config.yaml")
-    loss, actor = make_sac_agent(config, make_env("RiskToy"))
+    loss, actor = make_sac_loss(resolve_settings(config), make_env("RiskToy"))
     loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
     junction = torch.nn.functional.one_hot(torch.zeros(1, dtype=torch.long), RiskToyEnv().num_nodes).float()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -4,15 +4,15 @@ from hypothesis import settings
 
 
 def pytest_addoption(parser):
-    parser.addoption("--run-benchmarks", action="store_true", help="run the long benchmark-marked tests")
+    parser.addoption("--run-slow", action="store_true", help="also run the slow-marked tests")
 
 
 def pytest_collection_modifyitems(config, items):
-    if config.getoption("--run-benchmarks"):
+    if config.getoption("--run-slow"):
         return
-    skip = pytest.mark.skip(reason="long run: pass --run-benchmarks")
+    skip = pytest.mark.skip(reason="slow (training to convergence or several processes): pass --run-slow")
     for item in items:
-        if "benchmark" in item.keywords:
+        if "slow" in item.keywords:
             item.add_marker(skip)
 
 

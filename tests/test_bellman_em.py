@@ -116,8 +116,9 @@ def iterate_tabular_critic(step, start, iterations, batch=500, num_samples=200, 
     """Tabular Bellman-EM from a wrong start (``start``: ``[num_states, 4]`` locations, scale 1, equal weights).
 
     Each iteration takes ``batch`` transitions per state, computes the per-transition targets and pools them
-    (the statistics average of ERRATA 6, i.e. EM on the pooled samples). The transitions of a state come in their
-    exact proportions, so what is measured is the operator's fixed point, not the Monte-Carlo error of a batch.
+    (the statistics average of docs/paper_errata.md §6, i.e. EM on the pooled samples). The transitions of a state
+    come in their exact proportions, so what is measured is the operator's fixed point, not the Monte-Carlo error of
+    a batch.
     """
     generator = torch.Generator().manual_seed(seed)
     loc = torch.tensor(start, dtype=f64)
@@ -154,7 +155,7 @@ def two_state_chain(state, quantile):
 
 
 def crash_chain(state, quantile):
-    # ERRATA 6: every step crashes w.p. 0.2 (cost 4, terminal), else cost 0 and the chain goes on.
+    # docs/paper_errata.md §6: every step crashes w.p. 0.2 (cost 4, terminal), else cost 0 and the chain goes on.
     crash = quantile < 0.2
     return torch.where(crash, 4.0, 0.0).to(f64), state, crash
 

@@ -264,8 +264,8 @@ def test_moments_and_statistics_round_trip():
 
 
 def test_averaging_statistics_of_em_results_is_em_on_the_pooled_samples():
-    # ERRATA 6: the pooled fixed point. Per-transition EM from one start, statistics averaged over transitions,
-    # equals one EM step on all the transitions' samples together.
+    # docs/paper_errata.md §6: the pooled fixed point. Per-transition EM from one start, statistics averaged over
+    # transitions, equals one EM step on all the transitions' samples together.
     start = as_tensors([[0.0, 4.0]], [[1.0, 1.0]], [[0.7, 0.3]])
     samples = torch.cat([torch.randn(6, 50, dtype=f64), torch.randn(6, 50, dtype=f64) * 0.5 + 4], -1)
     per_transition = em_step(samples, *(t.expand(6, 2) for t in start))

@@ -20,6 +20,9 @@ from torchrl_scvar.mixture import (
     wasserstein1_between,
     wasserstein1_to_samples,
 )
+
+# Last: the objectives import the math above.
+from torchrl_scvar.objectives.constraint import discounted_threshold  # noqa: E402
 from torchrl_scvar.risk import (
     Expectation,
     GaussianCVaR,
@@ -29,7 +32,6 @@ from torchrl_scvar.risk import (
     RiskMeasure,
     SCVaR,
     UpperConfidenceBound,
-    discounted_threshold,
     gaussian_cvar,
     gaussian_cvar_factor,
     mixture_cvar,

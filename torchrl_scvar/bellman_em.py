@@ -1,4 +1,4 @@
-"""Bellman-EM targets of the GMM safety critic (paper Section 3.2, Alg. 2 steps 1-3; ERRATA 5)."""
+"""Bellman-EM targets of the GMM safety critic (paper Section 3.2, Alg. 2 steps 1-3; docs/paper_errata.md §5)."""
 
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ __all__ = ["BellmanEMEstimator", "bellman_em_target", "blend_sizes"]
 
 def blend_sizes(num_samples: int, blend: float) -> tuple[int, int]:
     """``(M1, M2)``: how many of the M samples come from the current mixture and how many are Bellman samples,
-    ``M1 = round((1 - beta) M)`` and ``M2 = M - M1`` (ERRATA 5)."""
+    ``M1 = round((1 - beta) M)`` and ``M2 = M - M1`` (docs/paper_errata.md §5)."""
     check_positive_int(num_samples, "num_samples")
     check_probability(blend, "blend", low_open=False)
     num_current = round((1 - blend) * num_samples)

@@ -3,8 +3,8 @@
 A batch of K-component mixtures is three tensors ``loc``, ``scale``, ``weight`` of shape ``[*batch, K]``: the
 component axis is always the last. Samples of a mixture are ``[*batch, N]``.
 
-The sampling operator of Eq. 10-11 and the EM iteration of Eq. 13-16 of the paper live here; see ERRATA 5 for the
-conventions the paper leaves implicit.
+The sampling operator of Eq. 10-11 and the EM iteration of Eq. 13-16 of the paper live here; see
+docs/paper_errata.md §5 for the conventions the paper leaves implicit.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ def _normal_pdf(z: Tensor) -> Tensor:
 
 
 def component_counts(weight: Tensor, num_samples: int) -> Tensor:
-    """Per-component sample counts of the sampling operator (Eq. 11, ERRATA 5).
+    """Per-component sample counts of the sampling operator (Eq. 11, docs/paper_errata.md §5).
 
     ``N_k = floor(w_k * N)``; the ``N - sum_k N_k`` left over go one each to the components with the largest
     weights.
@@ -87,7 +87,7 @@ def sample_mixture(
     """Draw ``num_samples`` samples from each mixture of a batch.
 
     Methods:
-        - ``"allocate"``: the paper's sampling operator (Eq. 10-11, ERRATA 5): exactly
+        - ``"allocate"``: the paper's sampling operator (Eq. 10-11, docs/paper_errata.md §5): exactly
           :func:`component_counts` samples from each component, each drawn independently.
         - ``"stratified"``: the same per-component counts, drawn through stratified uniforms and the inverse CDF
           of the component (one uniform in each of ``N_k`` equal slices of (0, 1)); a lower-variance variant of
@@ -266,7 +266,7 @@ def mixture_statistics(loc: Tensor, scale: Tensor, weight: Tensor) -> Tensor:
     """Per-component sufficient statistics ``(w, w * loc, w * (scale^2 + loc^2))``, ``[*batch, K, 3]``.
 
     Averaging these over a set of mixtures and mapping back with :func:`mixture_from_statistics` is the same as
-    fitting one EM M-step to the pooled samples (ERRATA 6): the pooled mixture keeps the mean of the set.
+    fitting one EM M-step to the pooled samples (docs/paper_errata.md §6): the pooled mixture keeps the mean of the set.
     """
     return torch.stack([weight, weight * loc, weight * (scale.square() + loc.square())], dim=-1)
 

@@ -40,8 +40,8 @@ class GMMHead(nn.Module):
     ``scale = softplus(.) + min_scale`` and ``weight = softmax(.)``. At initialisation the locations are spread
     evenly over ``loc_range`` and every scale is half its width, so the components overlap broadly: EM keeps
     identical components identical forever, and a component that starts far from every cost return gets no
-    responsibility and dies where it stands (where SCVaR, blind to weights, still sees it; ERRATA 4). The range
-    should cover the plausible returns, e.g. ``(0, max_cost / (1 - gamma))``.
+    responsibility and dies where it stands (where SCVaR, blind to weights, still sees it; docs/paper_errata.md §4).
+    The range should cover the plausible returns, e.g. ``(0, max_cost / (1 - gamma))``.
     """
 
     def __init__(

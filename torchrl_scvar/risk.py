@@ -1,7 +1,8 @@
 """Risk measures of cost-return distributions.
 
-Conventions (ERRATA 1): ``alpha`` is the *tail probability*. ``VaR_alpha = inf{x : F(x) >= 1 - alpha}``, CVaR is
-the mean beyond it, ``alpha = 1`` gives the mean (risk neutral) and ``alpha -> 0`` the worst case. A Gaussian has
+Conventions (docs/paper_errata.md §1): ``alpha`` is the *tail probability*. ``VaR_alpha = inf{x : F(x) >= 1 -
+alpha}``, CVaR is the mean beyond it, ``alpha = 1`` gives the mean (risk neutral) and ``alpha -> 0`` the worst case.
+A Gaussian has
 
     CVaR_alpha(N(mu, sigma^2)) = mu + sigma * phi(Phi^-1(1 - alpha)) / alpha.
 
@@ -11,7 +12,7 @@ K = E equal-weight points, a GMM critic K components), so every risk measure bel
 algorithms differ only in the measure they plug in.
 
 SCVaR (Eq. 9) is the largest component CVaR. It is *not* an upper bound of the mixture's CVaR in general
-(ERRATA 2): :class:`MaxRisk` of :class:`SCVaR` and :class:`MixtureCVaR` is.
+(docs/paper_errata.md §2): :class:`MaxRisk` of :class:`SCVaR` and :class:`MixtureCVaR` is.
 """
 
 from __future__ import annotations
@@ -35,7 +36,6 @@ __all__ = [
     "RiskMeasure",
     "SCVaR",
     "UpperConfidenceBound",
-    "discounted_threshold",
     "gaussian_cvar",
     "gaussian_cvar_factor",
     "mixture_cvar",
@@ -48,7 +48,7 @@ __all__ = [
 def gaussian_cvar_factor(alpha: float | Tensor) -> Tensor:
     """``phi(Phi^-1(1 - alpha)) / alpha``: the number of scales the CVaR of a Gaussian lies above its mean.
 
-    0.1 -> 1.754983, 0.5 -> 0.797885, 0.9 -> 0.194998, 1 -> 0 (ERRATA 1).
+    0.1 -> 1.754983, 0.5 -> 0.797885, 0.9 -> 0.194998, 1 -> 0 (docs/paper_errata.md §1).
     """
     check_probability(alpha, "alpha")
     if not isinstance(alpha, Tensor):
@@ -108,9 +108,9 @@ def _sample_alpha(alpha: float | Tensor, loc: Tensor) -> float | Tensor:
 def scvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor, weight_floor: float = 0.0) -> Tensor:
     """Supremum CVaR (Eq. 9): the largest component CVaR of each mixture.
 
-    Components whose weight is below ``weight_floor`` are left out of the max (ERRATA 4; the default 0 keeps all,
-    as in the paper); where every component is below it, the heaviest one is used. The weights enter only through
-    that selection, so SCVaR has no gradient with respect to them (paper Thm. 3), and only the arg-max component
+    Components whose weight is below ``weight_floor`` are left out of the max (docs/paper_errata.md §4; the default 0
+    keeps all, as in the paper); where every component is below it, the heaviest one is used. The weights enter only
+    through that selection, so SCVaR has no gradient with respect to them (paper Thm. 3), and only the arg-max component
     gets gradient (Thm. 4).
 
     Args:
@@ -192,20 +192,6 @@ def monte_carlo_cvar(
     ordered = samples.sort(-1, descending=True).values
     in_tail = torch.arange(num_samples, device=loc.device) < tail_size.unsqueeze(-1)
     return (ordered * in_tail).sum(-1) / tail_size
-
-
-def discounted_threshold(cost_limit: float, gamma: float, horizon: int) -> float:
-    """Per-step threshold of Eq. 19: ``d = D (1 - gamma^T) / ((1 - gamma) T)`` (``D / T`` when gamma = 1).
-
-    With gamma 0.99: D = 10, T = 1000 gives 1.0; D = 25, T = 1000 gives 2.5; D = 25, T = 500 gives 4.967.
-    """
-    if not isinstance(cost_limit, (int, float)) or isinstance(cost_limit, bool) or not cost_limit >= 0:
-        raise ValueError(f"cost_limit must be a number >= 0; got {cost_limit!r}.")
-    check_probability(gamma, "gamma")
-    check_positive_int(horizon, "horizon")
-    if gamma == 1:
-        return cost_limit / horizon
-    return cost_limit * (1 - gamma**horizon) / ((1 - gamma) * horizon)
 
 
 class RiskMeasure(nn.Module):
@@ -330,7 +316,7 @@ class UpperConfidenceBound(RiskMeasure):
 
 class MaxRisk(RiskMeasure):
     """The larger of two measures, e.g. ``MaxRisk(SCVaR(0.1), MixtureCVaR(0.1))``, which is at least both the
-    SCVaR and the exact mixture CVaR (ERRATA 2)."""
+    SCVaR and the exact mixture CVaR (docs/paper_errata.md §2)."""
 
     def __init__(self, first: RiskMeasure, second: RiskMeasure) -> None:
         super().__init__()

@@ -24,8 +24,8 @@ loss:
   num_components: 4        # K
   blend: 0.6               # beta
   num_samples: 500         # M
-  regression: parameters   # parameters (the paper) or moments (ERRATA 6)
-  weight_floor: 0.0        # SCVaR leaves out components lighter than this (ERRATA 4; 0 = the paper)
+  regression: parameters   # parameters (the paper) or moments (docs/paper_errata.md §6)
+  weight_floor: 0.0        # SCVaR leaves out components lighter than this (docs/paper_errata.md §4; 0 = the paper)
   loc_range: null          # [low, high] the GMM head spreads its initial locations over; null: [0, the env's largest discounted cost return]
   augmented_scale: null    # WC-SAC's damp_scale / CAL's c; null: the preset's (10 for wcsac, cal, gmm_cal; 0 otherwise)
 

@@ -5,7 +5,7 @@ import torch
 from torchrl.data import Unbounded
 from torchrl.envs import TransformedEnv
 
-from torchrl_scvar.envs import ENVS, RiskToyEnv, check_cost_spec, env_info, make_env
+from torchrl_scvar.envs import ENVS, RiskToyEnv, check_cost_spec, make_env
 from torchrl_scvar.envs import _safety_gymnasium_compat as compat
 
 
@@ -14,10 +14,7 @@ def test_unknown_names_list_the_known_ones():
         make_env("Hopper")
 
 
-def test_env_info_gives_the_threshold_of_eq_19():
-    assert env_info("HopperVelocity").threshold(0.99) == pytest.approx(2.5, abs=1e-3)
-    assert env_info("SafetyCarGoal1").threshold(0.99) == pytest.approx(1.0, abs=1e-3)
-    assert env_info("SafetyCarCircle1").threshold(0.99) == pytest.approx(4.967, abs=1e-3)
+def test_the_known_environments():
     assert set(ENVS) == {
         "HopperVelocity",
         "AntVelocity",

@@ -1,11 +1,13 @@
 """Small networks and batches for the loss tests."""
 
+from dataclasses import fields
+
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from torchrl_scvar.modules import make_actor, make_qvalue
-from torchrl_scvar.objectives import make_safe_sac_loss
+from torchrl_scvar.objectives import ConstraintOptions, make_safe_sac_loss
 
 OBSERVATION_DIM, ACTION_DIM, BATCH = 5, 2, 32
 ACTION_SPEC = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
@@ -37,12 +39,25 @@ def make_networks(hidden=(16, 16), risk_level_head=False, seed=0):
     return actor, qvalue
 
 
+def split_options(kwargs):
+    """``(ConstraintOptions of the option keywords, the other keywords)``."""
+    names = {field.name for field in fields(ConstraintOptions)}
+    options = ConstraintOptions(**{key: value for key, value in kwargs.items() if key in names})
+    return options, {key: value for key, value in kwargs.items() if key not in names}
+
+
 def make_loss(algorithm, hidden=(16, 16), threshold=1.0, seed=0, **kwargs):
     from torchrl_scvar.objectives import ALGORITHMS
 
     actor, qvalue = make_networks(hidden, ALGORITHMS[algorithm].adaptive_risk_level, seed)
-    kwargs.setdefault("num_samples", 64)
-    kwargs.setdefault("hidden", hidden)
+    options, rest = split_options({"num_samples": 64, "hidden": hidden, **kwargs})
     return make_safe_sac_loss(
-        algorithm, actor, qvalue, observation_dim=OBSERVATION_DIM, action_dim=ACTION_DIM, threshold=threshold, **kwargs
+        algorithm,
+        actor,
+        qvalue,
+        observation_dim=OBSERVATION_DIM,
+        action_dim=ACTION_DIM,
+        threshold=threshold,
+        options=options,
+        **rest,
     )

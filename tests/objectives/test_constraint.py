@@ -10,25 +10,28 @@ from torchrl.modules import MLP
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from torchrl_scvar.modules import make_qvalue
-from torchrl_scvar.objectives import ConstrainedLoss, make_constraint
+from torchrl_scvar.objectives import ConstraintOptions, constrained, make_constraint
 
 SPEC = Bounded(-torch.ones(1), torch.ones(1), (1,))
 THRESHOLD = 0.25
 
 
-def make_td3(constrained, seed=0):
+def make_td3(with_constraint, seed=0):
     torch.manual_seed(seed)
     actor = TensorDictModule(
         nn.Sequential(MLP(in_features=1, out_features=1, num_cells=[32, 32]), nn.Tanh()),
         in_keys=["observation"],
         out_keys=["action"],
     )
-    loss = TD3Loss(actor, make_qvalue(1, 1, (32, 32)), action_spec=SPEC)
+    qvalue = make_qvalue(1, 1, (32, 32))
+    if not with_constraint:
+        loss = TD3Loss(actor, qvalue, action_spec=SPEC)
+    else:
+        options = ConstraintOptions(hidden=(32, 32), num_samples=64, loc_range=(0.0, 1.0))
+        constraint = make_constraint("gmm_ssac", 2, THRESHOLD, options=options)
+        loss = constrained(TD3Loss)(actor, qvalue, action_spec=SPEC, constraint=constraint)
     loss.make_value_estimator(gamma=0.99)
-    if not constrained:
-        return loss, actor
-    constraint = make_constraint("gmm_ssac", 2, THRESHOLD, hidden=(32, 32), num_samples=64, loc_range=(0.0, 1.0))
-    return ConstrainedLoss(loss, constraint, actor), actor
+    return loss, actor
 
 
 def bandit_batch(size=256, actor=None):
@@ -85,9 +88,10 @@ def train(loss, actor, updates=600):
     return sum(late) / len(late), out
 
 
+@pytest.mark.slow
 def test_td3_with_the_scvar_constraint_learns_to_respect_the_cost_limit():
-    unconstrained_action, _ = train(*make_td3(constrained=False))
-    constrained_action, out = train(*make_td3(constrained=True))
+    unconstrained_action, _ = train(*make_td3(with_constraint=False))
+    constrained_action, out = train(*make_td3(with_constraint=True))
     assert unconstrained_action == pytest.approx(0.8, abs=0.1)
     # Cost (a + 1) / 2 <= 0.25 means a <= -0.5; the dual keeps the policy near that boundary (measured: -0.36).
     assert -0.7 < constrained_action < -0.1
@@ -96,16 +100,16 @@ def test_td3_with_the_scvar_constraint_learns_to_respect_the_cost_limit():
 
 
 def test_constrained_loss_adds_the_penalty_to_the_base_actor_loss_and_updates_every_target():
-    loss, actor = make_td3(constrained=True)
+    loss, actor = make_td3(with_constraint=True)
     batch = bandit_batch(64)
     torch.manual_seed(1)
-    base = loss.loss(batch.clone())
+    base = TD3Loss.forward(loss, batch.clone())
     torch.manual_seed(1)
     out = loss(batch.clone())
     policy = batch.clone()
     policy.set("action", actor(batch.select("observation").copy())["action"])
-    coefficient = loss.constraint.actor_coefficient(loss.constraint.risk_of(batch))
-    expected = base["loss_actor"] + coefficient * loss.constraint.risk_of(policy).mean()
+    coefficient = loss.constraint.actor_coefficient(loss.risk_of(batch))
+    expected = base["loss_actor"] + coefficient * loss.risk_of(policy).mean()
     torch.testing.assert_close(out["loss_actor"], expected)
     updater = SoftUpdate(loss, tau=1.0)
     assert set(updater._target_names) >= {
@@ -113,11 +117,11 @@ def test_constrained_loss_adds_the_penalty_to_the_base_actor_loss_and_updates_ev
         "target_qvalue_network_params",
         "target_actor_network_params",
     }
-    for params in loss.constraint.cost_critic_network_params.values(True, True):
+    for params in loss.cost_critic_network_params.values(True, True):
         params.data.add_(1.0)
     updater.step()
     for new, target in zip(
-        loss.constraint.cost_critic_network_params.values(True, True),
+        loss.cost_critic_network_params.values(True, True),
         loss.target_cost_critic_network_params.values(True, True),
         strict=True,
     ):
@@ -125,8 +129,6 @@ def test_constrained_loss_adds_the_penalty_to_the_base_actor_loss_and_updates_ev
 
 
 def test_constrained_loss_rejects_mismatched_action_keys():
-    loss, actor = make_td3(constrained=False)
-    constraint = make_constraint("gmm_ssac", 2, THRESHOLD, hidden=(8,), num_samples=16)
-    constraint.set_keys(action="act")
+    loss, actor = make_td3(with_constraint=True)
     with pytest.raises(ValueError, match="the constraint reads the action at 'act'"):
-        ConstrainedLoss(loss, constraint, actor)
+        loss.set_keys(action="act")

@@ -1,6 +1,6 @@
-"""ERRATA 6 through the real loss and network: the one-state crash chain (each step crashes with probability 0.2,
-cost 4, terminal; else cost 0 and the chain goes on; gamma 0.8, true mean return 2.2222; K = 4, M = 200, 512
-transitions a batch). The return law has atoms at 4 * 0.8^n with probabilities 0.2 * 0.8^n."""
+"""docs/paper_errata.md §6 through the real loss and network: the one-state crash chain (each step crashes with
+probability 0.2, cost 4, terminal; else cost 0 and the chain goes on; gamma 0.8, true mean return 2.2222; K = 4,
+M = 200, 512 transitions a batch). The return law has atoms at 4 * 0.8^n with probabilities 0.2 * 0.8^n."""
 
 import pytest
 import torch
@@ -10,7 +10,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar import mixture_moments, wasserstein1_to_samples
 from torchrl_scvar.modules import make_actor, make_qvalue
-from torchrl_scvar.objectives import make_safe_sac_loss
+from torchrl_scvar.objectives import ConstraintOptions, make_safe_sac_loss
 
 GAMMA, BATCH, TRUE_MEAN = 0.8, 512, 0.8 / 0.36
 
@@ -26,14 +26,11 @@ def train_on_the_crash_chain(regression, blend, updates, seed):
         action_dim=1,
         threshold=1.0,
         gamma=GAMMA,
-        hidden=(64, 64),
-        num_samples=200,
-        blend=blend,
-        regression=regression,
-        loc_range=(0.0, 4.0),
+        options=ConstraintOptions(
+            hidden=(64, 64), num_samples=200, blend=blend, regression=regression, loc_range=(0.0, 4.0)
+        ),
     )
-    constraint = loss.constraint
-    optimizer = torch.optim.Adam(constraint.cost_critic_network_params.values(True, True), lr=1e-3)
+    optimizer = torch.optim.Adam(loss.cost_critic_network_params.values(True, True), lr=1e-3)
     updater = SoftUpdate(loss, tau=0.05)
     observation = torch.ones(BATCH, 1)
     # The last third at a fifth of the learning rate: the targets are noisy, and the fixed point is what is measured.
@@ -55,20 +52,21 @@ def train_on_the_crash_chain(regression, blend, updates, seed):
             [BATCH],
         )
         optimizer.zero_grad()
-        constraint.cost_critic_loss(batch).mean().backward()
+        loss.cost_critic_loss(batch).mean().backward()
         optimizer.step()
         schedule.step()
         updater.step()
     # Read from the target critic: its Polyak average is steadier than the online critic's last step.
     with torch.no_grad():
         query = TensorDict({"observation": torch.ones(1, 1), "action": torch.zeros(1, 1)}, [1])
-        mixture = constraint.cost_critic.mixture(
-            constraint._critic_output(query, constraint.target_cost_critic_network_params)
+        mixture = loss.constraint.cost_critic.mixture(
+            loss._cost_critic_output(query, loss.target_cost_critic_network_params)
         )
     returns = 4 * GAMMA ** torch.distributions.Geometric(probs=torch.tensor(0.2)).sample((100000,))
     return mixture, mixture_moments(*mixture)[0].item(), wasserstein1_to_samples(*mixture, returns[None]).item()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("blend, seed", [(0.6, 0), (1.0, 4)])
 def test_moments_regression_recovers_the_mean_and_finds_the_crash_component(blend, seed):
     (loc, scale, weight), mean, distance = train_on_the_crash_chain("moments", blend, 900, seed)
@@ -79,6 +77,7 @@ def test_moments_regression_recovers_the_mean_and_finds_the_crash_component(blen
     assert distance < 0.15
 
 
+@pytest.mark.slow
 def test_parameters_regression_underestimates_at_high_blend_as_measured():
     """Pins the paper's regression (Alg. 2 step 11) as measured, so that nobody mistakes it for a bug.
 

@@ -4,9 +4,16 @@ from torchrl.collectors import Collector
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
+from tests.objectives.helpers import split_options
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.modules import make_actor, make_cost_critic, make_value
-from torchrl_scvar.objectives import PPO_ALGORITHMS, LagrangeMultiplier, SafePPOLoss, make_safe_ppo_loss
+from torchrl_scvar.objectives import (
+    PPO_ALGORITHMS,
+    ConstraintOptions,
+    LagrangeMultiplier,
+    SafePPOLoss,
+    make_safe_ppo_loss,
+)
 
 PPO_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction")
 
@@ -24,8 +31,9 @@ def make_loss(algorithm, seed=0, **kwargs):
     torch.manual_seed(seed)
     env = make_env("RiskToy")
     actor = make_actor(16, env.action_spec_unbatched, (16,), return_log_prob=True)
-    kwargs = {"hidden": (16,), "num_samples": 32, "loc_range": (0.0, 1.3), "threshold": 0.95, **kwargs}
-    return make_safe_ppo_loss(algorithm, actor, make_value(16, (16,)), observation_dim=16, **kwargs)
+    options, rest = split_options({"hidden": (16,), "num_samples": 32, "loc_range": (0.0, 1.3), **kwargs})
+    rest = {"threshold": 0.95, **rest}
+    return make_safe_ppo_loss(algorithm, actor, make_value(16, (16,)), observation_dim=16, options=options, **rest)
 
 
 def reference_ppo(loss):
@@ -73,10 +81,9 @@ def test_the_policy_sees_the_lagrangian_advantage():
 def test_cost_advantage_is_gae_over_the_cost_with_the_risk_value():
     loss = make_loss("gmm_sppo")
     data = loss.compute_advantages(collected_batch(loss.actor_network))
-    constraint = loss.constraint
     with torch.no_grad():
-        risk = constraint.risk_of(data).unsqueeze(-1)
-        next_risk = constraint.risk_of(data["next"]).unsqueeze(-1)
+        risk = loss.risk_of(data).unsqueeze(-1)
+        next_risk = loss.risk_of(data["next"]).unsqueeze(-1)
     expected, _ = generalized_advantage_estimate(
         0.99,
         0.95,
@@ -93,31 +100,30 @@ def test_cost_advantage_is_gae_over_the_cost_with_the_risk_value():
 @pytest.mark.parametrize("algorithm", ["ppo_lag", "gmm_sppo"])
 def test_the_cost_critic_regresses_on_targets_fixed_once_per_batch(algorithm):
     loss = make_loss(algorithm)
-    constraint = loss.constraint
     data = collected_batch(loss.actor_network)
     torch.manual_seed(3)
     data = loss.compute_advantages(data)
     with torch.no_grad():
-        prediction = constraint.predict(data)
+        prediction = loss.cost_critic_prediction(data)
         torch.manual_seed(3)
-        expected = constraint.cost_critic_target(data, prediction)
+        expected = loss.cost_critic_target(data, prediction)
     stored = data["cost_target"]
     assert len(stored.keys()) == len(expected)
     for index, part in enumerate(expected):
         torch.testing.assert_close(stored[str(index)], part)
     if algorithm == "ppo_lag":  # TD(0) from the target critic at s'
         with torch.no_grad():
-            next_value = constraint._critic_output(data["next"], constraint.target_cost_critic_network_params)
+            next_value = loss._cost_critic_output(data["next"], loss.target_cost_critic_network_params)
         live = (~data["next", "terminated"]).float()
         torch.testing.assert_close(stored["0"], data["next", "cost"] + 0.99 * live * next_value.get("cost_value"))
     # The epochs move the critic; each minibatch regresses on the stored targets, not on fresh ones.
     minibatch = data.reshape(-1)[:32]
     with torch.no_grad():
-        for parameter in constraint.cost_critic_network_params.values(True, True):
+        for parameter in loss.cost_critic_network_params.values(True, True):
             parameter.add_(0.1)
     stored_target = tuple(minibatch["cost_target"][str(index)] for index in range(len(expected)))
     torch.testing.assert_close(
-        loss(minibatch)["loss_cost_critic"], constraint.cost_critic_loss(minibatch, target=stored_target).mean()
+        loss(minibatch)["loss_cost_critic"], loss.cost_critic_loss(minibatch, target=stored_target).mean()
     )
 
 
@@ -145,7 +151,12 @@ def test_bad_input_is_rejected():
     actor = make_actor(16, env.action_spec_unbatched, (8,), return_log_prob=True)
     with pytest.raises(ValueError, match="dual_signal"):
         make_safe_ppo_loss(
-            "gmm_sppo", actor, make_value(16, (8,)), observation_dim=16, dual_signal="final", hidden=(8,)
+            "gmm_sppo",
+            actor,
+            make_value(16, (8,)),
+            observation_dim=16,
+            dual_signal="final",
+            options=ConstraintOptions(hidden=(8,)),
         )
     with pytest.raises(ValueError, match="needs the episodic cost_limit"):
         SafePPOLoss(actor, make_value(16, (8,)), dual_signal="episode_cost")
@@ -161,3 +172,14 @@ def test_bad_input_is_rejected():
     with pytest.raises(KeyError, match="compute_advantages"):
         loss(collected_batch(loss.actor_network).reshape(-1))
     assert set(PPO_ALGORITHMS) == {"ppo", "ppo_lag", "cvar_ppo", "gmm_sppo"}
+
+
+@pytest.mark.parametrize("algorithm", sorted(PPO_ALGORITHMS))
+def test_every_ppo_preset_writes_its_out_keys_and_stores_each_tensor_once(algorithm):
+    loss = make_loss(algorithm)
+    data = loss.compute_advantages(collected_batch(loss.actor_network)).reshape(-1)
+    written = set(loss(data).keys())
+    # ClipPPOLoss itself (TorchRL 0.15) writes explained_variance without listing it in its out_keys.
+    assert set(loss.out_keys) <= written and written - set(loss.out_keys) <= {"explained_variance"}
+    storages = [value.untyped_storage().data_ptr() for value in loss.state_dict().values() if value.numel()]
+    assert len(storages) == len(set(storages))

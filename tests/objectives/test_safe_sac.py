@@ -44,6 +44,7 @@ def test_every_preset_produces_every_loss_and_diagnostic(algorithm):
     loss = make_loss(algorithm)
     out = loss(make_batch())
     keys = set(out.keys())
+    assert keys == set(loss.out_keys)
     assert set(SAC_TERMS) <= keys
     for key in keys:
         assert torch.isfinite(out[key]).all(), key
@@ -57,6 +58,20 @@ def test_every_preset_produces_every_loss_and_diagnostic(algorithm):
         assert out["risk_component_histogram"].sum().item() == pytest.approx(1.0)
 
 
+@pytest.mark.parametrize("algorithm", sorted(ALGORITHMS))
+def test_every_tensor_appears_once_in_the_state_dict(algorithm):
+    state = make_loss(algorithm).state_dict()
+    storages = [value.untyped_storage().data_ptr() for value in state.values() if value.numel()]
+    assert len(storages) == len(set(storages))
+    if algorithm != "sac":
+        assert (
+            sum(key.startswith("cost_critic_network_params.") for key in state)
+            == sum(key.startswith("target_cost_critic_network_params.") for key in state)
+            > 0
+        )
+        assert not any(key.startswith("constraint.") and "network" in key for key in state)
+
+
 def gradient_owners(loss, term, batch):
     """Names of the parameter groups that `term` of the loss output sends gradient to."""
     loss.zero_grad(set_to_none=True)
@@ -64,7 +79,7 @@ def gradient_owners(loss, term, batch):
     groups = {
         "actor": loss.actor_network_params,
         "qvalue": loss.qvalue_network_params,
-        "cost_critic": loss.constraint.cost_critic_network_params,
+        "cost_critic": loss.cost_critic_network_params,
     }
     owners = {
         name
@@ -95,7 +110,7 @@ def test_the_actor_gets_risk_gradient_through_the_action_only_and_scvar_ignores_
     batch = make_batch()
     action = batch["action"].clone().requires_grad_()
     batch.set("action", action)
-    loc, scale, weight = constraint.cost_distribution(batch, detach_params=True)
+    loc, scale, weight = loss.cost_distribution(batch, detach_params=True)
     scale.retain_grad(), loc.retain_grad(), weight.retain_grad()
     constraint.risk(loc, scale, weight).sum().backward()
     assert action.grad is not None and action.grad.abs().sum() > 0
@@ -103,7 +118,7 @@ def test_the_actor_gets_risk_gradient_through_the_action_only_and_scvar_ignores_
     # Only the arg-max component's location and scale get gradient (paper Thm. 4).
     assert ((loc.grad != 0).sum(-1) == 1).all()
     torch.testing.assert_close(scale.grad.sum(-1), torch.full((32,), gaussian_cvar_factor(0.5).item()))
-    assert all(p.grad is None for p in constraint.cost_critic_network_params.values(True, True))
+    assert all(p.grad is None for p in loss.cost_critic_network_params.values(True, True))
 
 
 def test_actor_loss_adds_kappa_times_the_risk_of_the_policy_action():
@@ -126,7 +141,7 @@ def test_actor_loss_adds_kappa_times_the_risk_of_the_policy_action():
         action, _ = compute_rsample_log_prob(loss.actor_network.get_dist(actor_input))
     policy_batch = batch.clone()
     policy_batch.set("action", action)
-    risk = loss.constraint.risk_of(policy_batch)
+    risk = loss.risk_of(policy_batch)
     torch.testing.assert_close(with_risk - without_risk, 2.0 * risk.mean(), rtol=1e-4, atol=1e-4)
     assert metadata["coefficient"].item() == 2.0
 
@@ -154,13 +169,13 @@ def test_one_dual_step_raises_kappa_above_the_threshold_and_lowers_it_below(para
 def test_wcsac_and_cal_actor_coefficients_follow_the_official_rules():
     batch = make_batch()
     wcsac = make_loss("wcsac", threshold=0.3)
-    risk = wcsac.constraint.risk_of(batch)
+    risk = wcsac.risk_of(batch)
     kappa = math.log(2.0)
     # WC-SAC: beta - damp with damp = 10 * mean(d - CVaR), not clamped.
     expected = kappa - 10 * (0.3 - risk.mean())
     assert wcsac.constraint.actor_coefficient(risk).item() == pytest.approx(expected.item(), rel=1e-5)
     cal = make_loss("cal", threshold=50.0)
-    risk = cal.constraint.risk_of(batch)
+    risk = cal.risk_of(batch)
     # CAL: lambda - clamp(c * mean(d - UCB), max=lambda), i.e. max(0, lambda + c (UCB - d)).
     expected = max(0.0, kappa + 10 * (risk.mean().item() - 50.0))
     assert cal.constraint.actor_coefficient(risk).item() == pytest.approx(expected, abs=1e-6)
@@ -170,7 +185,7 @@ def test_soft_update_reaches_the_cost_critic_target():
     loss = make_loss("gmm_ssac")
     updater = SoftUpdate(loss, tau=0.5)
     target = loss.target_cost_critic_network_params.clone()
-    for params in loss.constraint.cost_critic_network_params.values(True, True):
+    for params in loss.cost_critic_network_params.values(True, True):
         params.data.add_(1.0)
     updater.step()
     moved = [
@@ -196,27 +211,26 @@ def test_adaptive_risk_level_is_trained_through_scvar():
 
 def test_time_limit_truncation_bootstraps_and_termination_does_not():
     loss = make_loss("sac_lag")
-    constraint = loss.constraint
     batch = make_batch(terminated=torch.tensor([[True]] * 16 + [[False]] * 16))
     batch["next", "done"] = torch.ones(32, 1, dtype=torch.bool)  # every step ends: 16 terminate, 16 are truncated
     batch.set(("next", "action"), batch["action"])
-    prediction = constraint._critic_output(batch, constraint.cost_critic_network_params)["cost_value"]
-    bootstrap = constraint._critic_output(batch["next"], constraint.target_cost_critic_network_params)["cost_value"]
+    prediction = loss.cost_critic_prediction(batch)
+    bootstrap = loss._cost_critic_output(batch["next"], loss.target_cost_critic_network_params)["cost_value"]
     cost = batch["next", "cost"]
     target = torch.where(batch["next", "terminated"], cost, cost + 0.99 * bootstrap)
-    expected = 0.5 * (prediction - target).square().squeeze(-1)
-    torch.testing.assert_close(constraint.cost_critic_loss(batch), expected)
+    expected = 0.5 * (prediction["cost_value"] - target).square().squeeze(-1)
+    torch.testing.assert_close(loss.cost_critic_loss(batch, prediction), expected)
 
 
 def test_bad_input_is_rejected_at_construction():
     actor, qvalue = make_networks()
-    from torchrl_scvar.objectives import make_safe_sac_loss
+    from torchrl_scvar.objectives import ConstraintOptions, make_safe_sac_loss
 
-    common = dict(observation_dim=OBSERVATION_DIM, action_dim=ACTION_DIM, hidden=(8,))
+    common = dict(observation_dim=OBSERVATION_DIM, action_dim=ACTION_DIM, options=ConstraintOptions(hidden=(8,)))
     with pytest.raises(ValueError, match="alpha"):
-        make_safe_sac_loss("gmm_ssac", actor, qvalue, threshold=1.0, alpha=1.5, **common)
+        ConstraintOptions(hidden=(8,), alpha=1.5)
     with pytest.raises(ValueError, match="num_components"):
-        make_safe_sac_loss("gmm_ssac", actor, qvalue, threshold=1.0, num_components=0, **common)
+        ConstraintOptions(hidden=(8,), num_components=0)
     with pytest.raises(ValueError, match="threshold"):
         make_safe_sac_loss("gmm_ssac", actor, qvalue, threshold=-1.0, **common)
     with pytest.raises(ValueError, match="unknown algorithm 'gmm'"):
@@ -240,6 +254,6 @@ def test_a_batch_without_cost_gets_a_clear_error():
     del batch["next", "cost"]
     with pytest.raises(KeyError, match="no cost at \\('next', 'cost'\\)"):
         loss(batch)
-    loss.constraint.set_keys(cost="penalty")
+    loss.set_keys(cost="penalty")
     batch.set(("next", "penalty"), torch.zeros(32, 1))
     assert torch.isfinite(loss(batch)["loss_cost_critic"])

@@ -19,7 +19,10 @@ def constant_policy(value):
     return TensorDictModule(layer, in_keys=["observation"], out_keys=["action"]), layer
 
 
-@pytest.mark.parametrize("kind", ["single", "multi_sync", "multi_async", "distributed", "ray"])
+@pytest.mark.parametrize(
+    "kind",
+    ["single", *(pytest.param(k, marks=pytest.mark.slow) for k in ("multi_sync", "multi_async", "distributed", "ray"))],
+)
 def test_workers_act_with_fresh_weights(kind, tmp_path):
     if kind == "ray":
         pytest.importorskip("ray")

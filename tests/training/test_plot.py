@@ -1,9 +1,9 @@
 import pytest
 from PIL import Image
 
+from recipes.sac_scvar import train as run
 from tests.training.helpers import toy_config
-from torchrl_scvar.plot import main as plot_main
-from torchrl_scvar.training.sac import run
+from torchrl_scvar.training.plot import main as plot_main
 
 
 def test_plots_are_written_as_images(tmp_path):

@@ -3,13 +3,14 @@ import shutil
 import numpy as np
 import pytest
 
+from recipes.ppo_scvar import train as run
 from tests.training.helpers import toy_config
 from torchrl_scvar.objectives import PPO_ALGORITHMS
-from torchrl_scvar.plot import read_scalar
 from torchrl_scvar.training.config import ConfigError
-from torchrl_scvar.training.ppo import run
+from torchrl_scvar.training.plot import read_scalar
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", sorted(PPO_ALGORITHMS))
 def test_every_ppo_preset_trains_on_the_toy_env_with_two_workers(algorithm, tmp_path):
     summary = run(

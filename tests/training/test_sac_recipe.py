@@ -8,14 +8,19 @@ import numpy as np
 import pytest
 import torch
 
+from recipes.sac_scvar import train as run
 from tests.training.helpers import RECIPES, TOY, toy_config
 from torchrl_scvar.objectives import ALGORITHMS
-from torchrl_scvar.plot import read_scalar
 from torchrl_scvar.training.config import ConfigError
-from torchrl_scvar.training.sac import run
+from torchrl_scvar.training.plot import read_scalar
+
+# The baselines and the paper's method in the default suite, every other preset with --run-slow.
+FAST_PRESETS = ("sac", "sac_lag", "wcsac", "cal", "gmm_ssac")
 
 
-@pytest.mark.parametrize("algorithm", sorted(ALGORITHMS))
+@pytest.mark.parametrize(
+    "algorithm", [pytest.param(a, marks=[] if a in FAST_PRESETS else pytest.mark.slow) for a in sorted(ALGORITHMS)]
+)
 def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
     summary = run(toy_config(tmp_path / "run", f"algorithm={algorithm}"))
     assert summary["frames"] == 256
@@ -42,6 +47,7 @@ def test_gmm_ssac_trains_on_batched_hopper_copies(tmp_path):
     assert state["counters"]["frames"] == 256
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["multi_sync", "multi_async", "distributed", "ray"])
 def test_each_collector_kind_trains_with_two_workers(kind, tmp_path):
     if kind == "ray":
@@ -102,6 +108,7 @@ def recipe_command(run_dir, *overrides):
     return [sys.executable, str(RECIPES / "sac_scvar.py"), *TOY["sac_scvar"], f"run_dir={run_dir}", *overrides]
 
 
+@pytest.mark.slow
 def test_kill_and_resume_reaches_the_frame_budget_exactly(tmp_path):
     run_dir = tmp_path / "run"
     overrides = [
@@ -136,6 +143,7 @@ def test_kill_and_resume_reaches_the_frame_budget_exactly(tmp_path):
     assert state["counters"]["frames"] == 1024
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["single", "multi_sync"])
 def test_ctrl_c_writes_a_checkpoint(tmp_path, kind):
     run_dir = tmp_path / "run"

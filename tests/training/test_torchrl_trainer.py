@@ -10,14 +10,15 @@ from torchrl.trainers.algorithms import SACTrainer
 
 from tests.training.helpers import toy_config
 from torchrl_scvar.envs import make_env
-from torchrl_scvar.training.sac import make_sac_agent, make_sac_optimizer
+from torchrl_scvar.training.config import resolve_settings
+from torchrl_scvar.training.factories import make_optimizer, make_sac_loss
 
 
 def test_gmm_ssac_trains_through_torchrl_sac_trainer(tmp_path):
     config = toy_config(tmp_path, "algorithm=gmm_ssac")
     env = make_env("RiskToy", num_envs=8, seed=0)
-    loss, actor = make_sac_agent(config, env)
-    optimizer = make_sac_optimizer(config, loss)
+    loss, actor = make_sac_loss(resolve_settings(config), env)
+    optimizer = make_optimizer(config, loss)
     assert {group["name"]: group["lr"] for group in optimizer.param_groups} == {
         "actor": 3e-4,
         "critic": 1e-3,

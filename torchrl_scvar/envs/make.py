@@ -23,8 +23,6 @@ from torchrl.envs import (
 from torchrl.envs.libs.gym import default_info_dict_reader, set_gym_backend
 from torchrl.envs.transforms.utils import _get_reset
 
-from torchrl_scvar.risk import discounted_threshold
-
 __all__ = ["ENVS", "EnvInfo", "EpisodeCostSum", "check_cost_spec", "env_info", "make_env"]
 
 
@@ -42,10 +40,6 @@ class EnvInfo:
     """The largest per-step cost."""
     max_episode_cost: float | None = None
     """The largest cost of a whole episode, where it is known to be smaller than T times the largest step."""
-
-    def threshold(self, gamma: float) -> float:
-        """The per-step threshold d of Eq. 19."""
-        return discounted_threshold(self.cost_limit, gamma, self.horizon)
 
     def max_cost_return(self, gamma: float) -> float:
         """An upper bound of the discounted cost return: where a cost critic's outputs should start spread."""

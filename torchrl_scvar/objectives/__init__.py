@@ -1,7 +1,14 @@
-"""TorchRL loss modules: the risk constraint, safe SAC and the algorithm presets."""
+"""TorchRL loss modules: the risk constraint, safe SAC and PPO, any TorchRL loss constrained, and the presets."""
 
-from torchrl_scvar.objectives.constraint import ConstrainedLoss, CostConstraint, adopt_targets
+from torchrl_scvar.objectives.constraint import (
+    ConstrainedLoss,
+    ConstraintHost,
+    CostConstraint,
+    constrained,
+    discounted_threshold,
+)
 from torchrl_scvar.objectives.cost_critics import (
+    REGRESSIONS,
     CostCritic,
     EnsembleCostCritic,
     GaussianCostCritic,
@@ -13,29 +20,35 @@ from torchrl_scvar.objectives.presets import (
     ALGORITHMS,
     PPO_ALGORITHMS,
     Algorithm,
+    ConstraintOptions,
     make_constraint,
     make_risk,
     make_safe_ppo_loss,
     make_safe_sac_loss,
 )
-from torchrl_scvar.objectives.safe_ppo import SafePPOLoss
+from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 
 __all__ = [
     "ALGORITHMS",
     "Algorithm",
     "ConstrainedLoss",
+    "ConstraintHost",
+    "ConstraintOptions",
     "CostConstraint",
     "CostCritic",
+    "DUAL_SIGNALS",
     "EnsembleCostCritic",
     "GMMCostCritic",
     "GaussianCostCritic",
     "LagrangeMultiplier",
     "PPO_ALGORITHMS",
+    "REGRESSIONS",
     "SafePPOLoss",
     "SafeSACLoss",
     "ScalarCostCritic",
-    "adopt_targets",
+    "constrained",
+    "discounted_threshold",
     "make_constraint",
     "make_risk",
     "make_safe_ppo_loss",

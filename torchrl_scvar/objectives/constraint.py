@@ -1,66 +1,65 @@
-"""The risk constraint ``Risk(s, a) <= d`` as a TorchRL loss: a cost critic, a risk measure and a dual weight.
+"""The risk constraint ``Risk(s, a) <= d`` and the machinery a TorchRL loss uses to host it.
 
-:class:`CostConstraint` is the piece to drop into any actor-critic loss: it trains the cost critic
-(``loss_cost_critic``), the dual weight (``loss_lagrange``), and gives the actor its penalty
-``coefficient * Risk(s, pi(s))``. :class:`SafeSACLoss` builds it into SAC; :class:`ConstrainedLoss` attaches it
-to any other TorchRL loss with an actor (TD3, DDPG, ...).
+- :func:`discounted_threshold`: the per-step budget d of a cost limit D over a horizon T (Eq. 19).
+- :class:`CostConstraint`: the math of the constraint, a plain ``nn.Module`` with no networks: the cost-critic kind
+  (how to read and train a cost distribution), the risk measure, the dual weight, d and the cost discount.
+- :class:`ConstraintHost`: what a loss that hosts a constraint gets: it registers the cost critic network with
+  ``convert_to_functional(..., create_target_params=True)`` as TorchRL's losses register their critics, so that one
+  ``SoftUpdate(loss)`` updates its target, and :meth:`ConstraintHost.constraint_terms` computes the constraint's
+  terms, the one place they are computed. :class:`~torchrl_scvar.objectives.SafeSACLoss`,
+  :class:`~torchrl_scvar.objectives.SafePPOLoss` and :func:`constrained` (any TorchRL actor-critic loss) use it.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from torch import Tensor
+from torch import Tensor, nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _vmap_func
 
-from torchrl_scvar._validation import check_batch_entry, check_probability, validation
+from torchrl_scvar._validation import check_batch_entry, check_positive_int, check_probability, validation
 from torchrl_scvar.objectives.cost_critics import CostCritic, GMMCostCritic
 from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
 from torchrl_scvar.risk import RiskMeasure, gaussian_cvar
 
-__all__ = ["ConstrainedLoss", "CostConstraint", "adopt_targets"]
+__all__ = ["ConstrainedLoss", "ConstraintHost", "CostConstraint", "constrained", "discounted_threshold"]
 
 
-def adopt_targets(host: LossModule, child: LossModule) -> None:
-    """Register ``child``'s parameter sets and target parameters on ``host`` too, so that one
-    ``SoftUpdate(host)`` updates every target (TorchRL's updaters look only at a loss's direct children)."""
-    for name, module in list(child.named_children()):
-        if name.startswith("target_") and name.endswith("_params"):
-            source = name[len("target_") :]
-            setattr(host, source, getattr(child, source))
-            setattr(host, name, module)
-            host._has_update_associated.setdefault(source[: -len("_params")], False)
-    host._has_update_associated.update(child._has_update_associated)
-    child._has_update_associated = host._has_update_associated
+def discounted_threshold(cost_limit: float, gamma: float, horizon: int) -> float:
+    """Per-step threshold of Eq. 19: ``d = D (1 - gamma^T) / ((1 - gamma) T)`` (``D / T`` when gamma = 1).
+
+    With gamma 0.99: D = 10, T = 1000 gives 1.0; D = 25, T = 1000 gives 2.5; D = 25, T = 500 gives 4.967.
+    """
+    if not isinstance(cost_limit, (int, float)) or isinstance(cost_limit, bool) or not cost_limit >= 0:
+        raise ValueError(f"cost_limit must be a number >= 0; got {cost_limit!r}.")
+    check_probability(gamma, "gamma")
+    check_positive_int(horizon, "horizon")
+    if gamma == 1:
+        return cost_limit / horizon
+    return cost_limit * (1 - gamma**horizon) / ((1 - gamma) * horizon)
 
 
-class CostConstraint(LossModule):
-    """A cost critic, a risk measure and a Lagrange multiplier for the constraint ``Risk(s, a) <= d``.
+class CostConstraint(nn.Module):
+    """The constraint ``Risk(s, a) <= d``: a cost-critic kind, a risk measure, a dual weight, d and gamma.
 
-    Losses (:meth:`forward`):
-        - ``loss_cost_critic``: the critic kind's regression (see :mod:`~torchrl_scvar.objectives.cost_critics`),
-          bootstrapped from the target critic at ``(s', a')``; the next action ``a'`` must be in the input at
-          ``("next", action)``, drawn from the current policy.
-        - ``loss_lagrange``: ``kappa * mean(d - Risk(s, a))`` on the batch's own actions (Eq. 22), the risk
-          detached.
-
-    The actor's penalty is ``coefficient * Risk(s, pi(s))`` with the critic's parameters detached (the actor gets
-    gradient from the risk through the action only) and ``coefficient = kappa + augmented_scale * mean(Risk(s, a)
-    - d)``, detached: plain kappa for GMM-SSAC and SAC-Lag, WC-SAC's ``beta - damp`` with ``augmented_scale =
-    damp_scale``, and CAL's augmented-Lagrangian coefficient with ``nonnegative_coefficient=True``
-    (``max(0, lambda + c * mean(UCB - d))``).
+    It holds no network: the loss that hosts it (:class:`ConstraintHost`) owns the cost critic's parameters and
+    their target copy. The actor's penalty is ``coefficient * Risk(s, pi(s))`` with ``coefficient = kappa +
+    augmented_scale * mean(Risk(s, a) - d)``, detached: plain kappa for GMM-SSAC and SAC-Lag, WC-SAC's ``beta -
+    damp`` with ``augmented_scale = damp_scale``, and CAL's augmented-Lagrangian coefficient with
+    ``nonnegative_coefficient=True`` (``max(0, lambda + c * mean(UCB - d))``). The dual weight learns from
+    ``kappa * mean(d - Risk(s, a))`` on the batch's own actions (Eq. 22).
 
     Args:
-        cost_critic: a cost-critic kind wrapping its network (its parameters move into this loss, with a target
-            copy that ``SoftUpdate`` updates).
+        cost_critic: a cost-critic kind wrapping its network (the host converts the network to functional form).
         risk: the risk measure, e.g. :class:`~torchrl_scvar.SCVaR`.
-        threshold: the per-step threshold d >= 0 (Eq. 19, :func:`~torchrl_scvar.discounted_threshold`).
+        threshold: the per-step threshold d >= 0 (Eq. 19, :func:`discounted_threshold`).
 
     Keyword Args:
         lagrange: the dual weight (default :class:`LagrangeMultiplier` with its defaults).
@@ -68,33 +67,7 @@ class CostConstraint(LossModule):
         augmented_scale: >= 0, see above.
         nonnegative_coefficient: clamp the actor's coefficient at 0.
         adaptive_risk_level: read a per-sample tail level alpha(s) from ``risk_level`` (written by the actor).
-        reduction: how :meth:`forward` reduces the critic's per-sample loss, ``"mean"`` or ``"sum"``.
-
-    Keys (``set_keys``): ``action``, ``cost`` and ``terminated`` (read under ``"next"``), ``risk_level``.
     """
-
-    @dataclass
-    class _AcceptedKeys:
-        """Tensordict keys of :class:`CostConstraint`.
-
-        Attributes:
-            action: the action; the next action is read at ``("next", action)``. Defaults to ``"action"``.
-            cost: the per-step cost, read under ``"next"``. Defaults to ``"cost"``.
-            terminated: the terminal flag, read under ``"next"``. Defaults to ``"terminated"``.
-            risk_level: the per-sample tail level of the adaptive-alpha variant. Defaults to ``"risk_level"``.
-        """
-
-        action: NestedKey = "action"
-        cost: NestedKey = "cost"
-        terminated: NestedKey = "terminated"
-        risk_level: NestedKey = "risk_level"
-
-    default_keys = _AcceptedKeys
-    tensor_keys: _AcceptedKeys
-
-    cost_critic_network: TensorDictModule
-    cost_critic_network_params: TensorDictParams
-    target_cost_critic_network_params: TensorDictParams
 
     def __init__(
         self,
@@ -107,10 +80,8 @@ class CostConstraint(LossModule):
         augmented_scale: float = 0.0,
         nonnegative_coefficient: bool = False,
         adaptive_risk_level: bool = False,
-        reduction: str = "mean",
     ) -> None:
         super().__init__()
-        self.reduction = reduction
         if not isinstance(cost_critic, CostCritic):
             raise ValueError(f"cost_critic must be a CostCritic; got {type(cost_critic).__name__}.")
         if not isinstance(risk, RiskMeasure):
@@ -130,110 +101,20 @@ class CostConstraint(LossModule):
         self.threshold, self.gamma = float(threshold), float(gamma)
         self.augmented_scale, self.nonnegative_coefficient = float(augmented_scale), nonnegative_coefficient
         self.adaptive_risk_level = adaptive_risk_level
-        members = cost_critic.num_members
-        self.convert_to_functional(
-            cost_critic.network,
-            "cost_critic_network",
-            expand_dim=members if members > 1 else None,
-            create_target_params=True,
-        )
-        self._vmap_critic = (
-            _vmap_func(self.cost_critic_network, (None, 0), randomness="different") if members > 1 else None
-        )
-        self._tensor_keys = self._AcceptedKeys()
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        pass
 
     @property
-    def in_keys(self) -> list[NestedKey]:
-        keys = self.tensor_keys
-        critic_inputs = list(self.cost_critic_network.in_keys)
-        return [
-            *critic_inputs,
-            *(("next", key) for key in critic_inputs),
-            ("next", keys.cost),
-            ("next", keys.terminated),
-        ]
-
-    # --- the critic ----------------------------------------------------------------------------------------------
-
-    def _critic_output(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
-        inputs = tensordict.select(*self.cost_critic_network.in_keys, strict=False)
-        missing = [key for key in self.cost_critic_network.in_keys if key not in inputs.keys(include_nested=True)]
-        if missing:
-            raise KeyError(f"the cost critic reads {missing}, missing from the input tensordict.")
-        if self._vmap_critic is not None:
-            return self._vmap_critic(inputs, params)
-        with params.to_module(self.cost_critic_network):
-            return self.cost_critic_network(inputs)
-
-    def cost_distribution(
-        self, tensordict: TensorDictBase, *, detach_params: bool = False
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """The critic's cost-return mixture ``(loc, scale, weight)`` ``[*batch, K]`` at the tensordict's
-        (observation, action). With ``detach_params`` gradients reach the inputs (the action) but not the critic."""
-        params = self.cost_critic_network_params
-        output = self._critic_output(tensordict, params.detach() if detach_params else params)
-        return self.cost_critic.mixture(output)
-
-    def risk_of(
-        self, tensordict: TensorDictBase, risk_level: Tensor | None = None, *, detach_params: bool = True
-    ) -> Tensor:
-        """``Risk(s, a)`` ``[*batch]`` at the tensordict's (observation, action), with a per-sample tail level
-        where the constraint is adaptive."""
-        return self.risk(*self.cost_distribution(tensordict, detach_params=detach_params), alpha=risk_level)
-
-    def predict(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The critic's raw output at the tensordict's (observation, action), with gradient to its parameters."""
-        return self._critic_output(tensordict, self.cost_critic_network_params)
-
-    def cost_critic_target(self, tensordict: TensorDictBase, prediction: TensorDictBase) -> tuple[Tensor, ...]:
-        """The critic kind's regression target (detached, each ``[*batch, n]``), bootstrapped from the target critic
-        at the next step; an (s, a) critic needs the next action at ``("next", action)``, a state critic (PPO) only
-        the next state. ``prediction``: the output of :meth:`predict` on the same batch."""
-        keys = self.tensor_keys
-        next_tensordict = tensordict.get("next")
-        reads_action = keys.action in self.cost_critic_network.in_keys
-        if reads_action and keys.action not in next_tensordict.keys(include_nested=True):
-            raise KeyError(
-                f"CostConstraint needs the next action at ('next', {keys.action!r}), drawn from the current policy "
-                "(a' ~ pi(s')), to bootstrap the cost critic."
-            )
-        batch_shape = tensordict.batch_size
-        cost = _read_cost(tensordict, keys.cost, batch_shape)
-        terminated = check_batch_entry(
-            tensordict.get(("next", keys.terminated)), f"('next', {keys.terminated!r})", batch_shape
-        ).bool()
-        with torch.no_grad():
-            bootstrap = self._critic_output(next_tensordict, self.target_cost_critic_network_params)
-            return self.cost_critic.regression_target(prediction.detach(), bootstrap, cost, terminated, self.gamma)
-
-    def cost_critic_loss(
-        self,
-        tensordict: TensorDictBase,
-        prediction: TensorDictBase | None = None,
-        target: tuple[Tensor, ...] | None = None,
-    ) -> Tensor:
-        """Per-sample loss of the cost critic ``[*batch]``. ``prediction``: the output of :meth:`predict` on the
-        same batch, if already computed; ``target``: its :meth:`cost_critic_target`, if already computed."""
-        if prediction is None:
-            prediction = self.predict(tensordict)
-        if target is None:
-            target = self.cost_critic_target(tensordict, prediction)
-        return self.cost_critic.regression_loss(prediction, target)
-
-    # --- the dual ------------------------------------------------------------------------------------------------
+    def out_keys(self) -> list[str]:
+        """The entries :meth:`ConstraintHost.constraint_terms` writes."""
+        keys = ["loss_cost_critic", "loss_lagrange", "risk", "kappa"]
+        if isinstance(self.cost_critic, GMMCostCritic):
+            keys += ["cost_weight_mean", "risk_component_histogram"]
+        return keys + (["risk_level"] if self.adaptive_risk_level else [])
 
     def actor_coefficient(self, risk_data: Tensor) -> Tensor:
         """The detached weight of ``Risk(s, pi(s))`` in the actor's loss (see the class docstring)."""
         with torch.no_grad():
             coefficient = self.lagrange() + self.augmented_scale * (risk_data.mean() - self.threshold)
             return coefficient.clamp_min(0) if self.nonnegative_coefficient else coefficient
-
-    def lagrange_loss(self, risk_data: Tensor) -> Tensor:
-        """Eq. 22 on the batch's own actions."""
-        return self.lagrange.loss(risk_data, self.threshold)
 
     def diagnostics(
         self, mixture: tuple[Tensor, Tensor, Tensor], risk: Tensor, risk_level: Tensor | None = None
@@ -252,22 +133,160 @@ class CostConstraint(LossModule):
             out["risk_level"] = risk_level.detach().mean()
         return out
 
-    @validation(False)
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """``loss_cost_critic``, ``loss_lagrange`` and diagnostics (the risk level, if adaptive, read from the
-        input). The actor's penalty is not here: it needs the policy's action with gradient (see
-        :class:`ConstrainedLoss` and :class:`SafeSACLoss`)."""
-        risk_level = tensordict.get(self.tensor_keys.risk_level) if self.adaptive_risk_level else None
-        prediction = self.predict(tensordict)
+    def extra_repr(self) -> str:
+        return f"cost_critic={type(self.cost_critic).__name__}, threshold={self.threshold:.4g}, gamma={self.gamma}"
+
+
+class ConstraintHost:
+    """Mixin of a TorchRL :class:`~torchrl.objectives.LossModule` that hosts a :class:`CostConstraint`.
+
+    The host calls :meth:`_register_constraint` at the end of its ``__init__``; its ``_AcceptedKeys`` have
+    ``action``, ``terminated`` (read under ``"next"``), ``cost`` (read under ``"next"``) and ``risk_level``.
+    The cost critic's parameters are ``cost_critic_network_params`` (``[E, ...]`` for an ensemble of E members) and
+    their target copy ``target_cost_critic_network_params``; the constraint's dual weight lives in
+    ``constraint.lagrange``. Every tensor appears once in ``state_dict()``.
+    """
+
+    constraint: CostConstraint | None
+    cost_critic_network: TensorDictModule
+    cost_critic_network_params: TensorDictParams
+    target_cost_critic_network_params: TensorDictParams
+
+    def _register_constraint(self, constraint: CostConstraint | None) -> None:
+        if constraint is not None and not isinstance(constraint, CostConstraint):
+            raise ValueError(f"constraint must be a CostConstraint; got {type(constraint).__name__}.")
+        self.constraint = constraint
+        if constraint is None:
+            return
+        members = constraint.cost_critic.num_members
+        self.convert_to_functional(
+            constraint.cost_critic.network,
+            "cost_critic_network",
+            expand_dim=members if members > 1 else None,
+            create_target_params=True,
+        )
+        self._vmap_cost_critic = (
+            _vmap_func(self.cost_critic_network, (None, 0), randomness="different") if members > 1 else None
+        )
+
+    @property
+    def out_keys(self) -> list[str]:
+        if self._out_keys is None:
+            keys = list(super().out_keys)  # the base loss's, which it caches in _out_keys
+            if self.constraint is not None:
+                keys += [key for key in self._constraint_out_keys() if key not in keys]
+            self._out_keys = keys
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values) -> None:
+        self._out_keys = values
+
+    def _constraint_out_keys(self) -> list[str]:
+        return self.constraint.out_keys
+
+    # --- the cost critic -----------------------------------------------------------------------------------------
+
+    def _cost_critic_output(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
+        inputs = tensordict.select(*self.cost_critic_network.in_keys, strict=False)
+        missing = [key for key in self.cost_critic_network.in_keys if key not in inputs.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"the cost critic reads {missing}, missing from the input tensordict.")
+        if self._vmap_cost_critic is not None:
+            return self._vmap_cost_critic(inputs, params)
+        with params.to_module(self.cost_critic_network):
+            return self.cost_critic_network(inputs)
+
+    def cost_critic_prediction(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The cost critic's raw output at the tensordict's (observation, action), with gradient to its
+        parameters."""
+        return self._cost_critic_output(tensordict, self.cost_critic_network_params)
+
+    def cost_distribution(
+        self, tensordict: TensorDictBase, *, detach_params: bool = False
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The critic's cost-return mixture ``(loc, scale, weight)`` ``[*batch, K]`` at the tensordict's
+        (observation, action). With ``detach_params`` gradients reach the inputs (the action) but not the critic."""
+        params = self.cost_critic_network_params
+        output = self._cost_critic_output(tensordict, params.detach() if detach_params else params)
+        return self.constraint.cost_critic.mixture(output)
+
+    def risk_of(
+        self, tensordict: TensorDictBase, risk_level: Tensor | None = None, *, detach_params: bool = True
+    ) -> Tensor:
+        """``Risk(s, a)`` ``[*batch]`` at the tensordict's (observation, action), with a per-sample tail level
+        where the constraint is adaptive."""
+        return self.constraint.risk(*self.cost_distribution(tensordict, detach_params=detach_params), alpha=risk_level)
+
+    def cost_critic_target(self, tensordict: TensorDictBase, prediction: TensorDictBase) -> tuple[Tensor, ...]:
+        """The critic kind's regression target (detached, each ``[*batch, n]``), bootstrapped from the *target*
+        critic at the next step; an (s, a) critic needs the next action at ``("next", action)``, drawn from the
+        current policy, a state critic (PPO) only the next state. ``prediction``: the output of
+        :meth:`cost_critic_prediction` on the same batch."""
+        keys = self.tensor_keys
+        next_tensordict = tensordict.get("next")
+        reads_action = keys.action in self.cost_critic_network.in_keys
+        if reads_action and keys.action not in next_tensordict.keys(include_nested=True):
+            raise KeyError(
+                f"the cost critic needs the next action at ('next', {keys.action!r}), drawn from the current policy "
+                "(a' ~ pi(s')), to bootstrap."
+            )
+        batch_shape = tensordict.batch_size
+        cost = _read_cost(tensordict, keys.cost, batch_shape)
+        terminated = check_batch_entry(
+            tensordict.get(("next", keys.terminated)), f"('next', {keys.terminated!r})", batch_shape
+        ).bool()
         with torch.no_grad():
-            mixture = self.cost_critic.mixture(prediction.detach())
-            risk_data = self.risk(*mixture, alpha=risk_level)
-        out = {
-            "loss_cost_critic": self._reduce_loss(self.cost_critic_loss(tensordict, prediction), tensordict=tensordict),
-            "loss_lagrange": self.lagrange_loss(risk_data),
-            **self.diagnostics(mixture, risk_data, risk_level),
+            bootstrap = self._cost_critic_output(next_tensordict, self.target_cost_critic_network_params)
+            return self.constraint.cost_critic.regression_target(
+                prediction.detach(), bootstrap, cost, terminated, self.constraint.gamma
+            )
+
+    def cost_critic_loss(
+        self,
+        tensordict: TensorDictBase,
+        prediction: TensorDictBase | None = None,
+        target: tuple[Tensor, ...] | None = None,
+    ) -> Tensor:
+        """Per-sample loss of the cost critic ``[*batch]``: its ``prediction`` (default
+        :meth:`cost_critic_prediction`) against ``target`` (default :meth:`cost_critic_target`)."""
+        if prediction is None:
+            prediction = self.cost_critic_prediction(tensordict)
+        if target is None:
+            target = self.cost_critic_target(tensordict, prediction)
+        return self.constraint.cost_critic.regression_loss(prediction, target)
+
+    # --- the constraint's terms ----------------------------------------------------------------------------------
+
+    def constraint_terms(
+        self,
+        tensordict: TensorDictBase,
+        prediction: TensorDictBase,
+        target: tuple[Tensor, ...],
+        risk_data: Tensor,
+        *,
+        dual_risk: Tensor | None = None,
+        dual_threshold: float | None = None,
+        risk_level: Tensor | None = None,
+        weights: Tensor | None = None,
+    ) -> dict[str, Tensor]:
+        """``loss_cost_critic`` (the kind's regression of ``prediction`` on ``target``), ``loss_lagrange`` (Eq. 22:
+        ``kappa * mean(d - risk)`` on ``dual_risk``, by default ``risk_data``, the risk at the batch's own actions;
+        0 with no gradient to kappa when ``dual_risk`` is empty) and the diagnostics."""
+        constraint = self.constraint
+        dual_risk = risk_data if dual_risk is None else dual_risk
+        threshold = constraint.threshold if dual_threshold is None else dual_threshold
+        lagrange = constraint.lagrange
+        loss_lagrange = lagrange.loss(dual_risk, threshold) if dual_risk.numel() else lagrange() * 0.0
+        loss_cost_critic = self._reduce_loss(
+            self.cost_critic_loss(tensordict, prediction, target), tensordict=tensordict, weights=weights
+        )
+        mixture = constraint.cost_critic.mixture(prediction.detach())
+        return {
+            "loss_cost_critic": loss_cost_critic,
+            "loss_lagrange": loss_lagrange,
+            **constraint.diagnostics(mixture, risk_data, risk_level),
         }
-        return TensorDict(out, batch_size=[])
 
 
 def _read_cost(tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Size) -> Tensor:
@@ -283,61 +302,102 @@ def _read_cost(tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Si
     return cost
 
 
-class ConstrainedLoss(LossModule):
-    """Any TorchRL actor-critic loss with a :class:`CostConstraint` attached.
+class ConstrainedLoss(ConstraintHost):
+    """Mixin that adds a :class:`CostConstraint` to a TorchRL actor-critic loss with ``actor_network`` and
+    ``actor_network_params`` (TD3, DDPG, ...): build the class with :func:`constrained`.
 
-    The output is the base loss's, plus the constraint's ``loss_cost_critic``, ``loss_lagrange`` and diagnostics,
-    and ``loss_actor`` gains ``coefficient * mean Risk(s, pi(s))``. The actor runs once more on s (with gradient,
-    for the penalty) and on s' (without, for the cost critic's bootstrap action) in the exploration mode given.
-    Every target, the base's and the constraint's, is updated by one ``SoftUpdate(constrained_loss)``.
+    The output is the base loss's, plus the constraint's terms (:meth:`ConstraintHost.constraint_terms`) and
+    ``actor_coefficient``, and ``loss_actor`` gains ``coefficient * mean Risk(s, pi(s))``. The actor runs once more
+    on s (with gradient, for the penalty) and on s' (without, for the cost critic's bootstrap action) in
+    ``exploration_type``. Every target, the base's and the cost critic's, is a direct child, so one
+    ``SoftUpdate(loss)`` updates them all.
 
-    Args:
-        loss: the base loss, e.g. ``torchrl.objectives.TD3Loss``.
+    Keyword Args:
         constraint: the constraint.
-        actor_network: the policy (the module whose parameters the base loss trains), writing ``action``.
         exploration_type: how the actor acts for the penalty and the bootstrap (default: deterministic, right for
             TD3 and DDPG; use ``ExplorationType.RANDOM`` for stochastic policies).
+        *args, **kwargs: the base loss's arguments.
     """
+
+    @dataclass
+    class _ConstraintKeys:
+        """Keys the constraint reads, on top of the base loss's: ``cost`` (under ``"next"``) and ``risk_level``."""
+
+        cost: NestedKey = "cost"
+        risk_level: NestedKey = "risk_level"
 
     def __init__(
         self,
-        loss: LossModule,
+        *args,
         constraint: CostConstraint,
-        actor_network: TensorDictModule,
-        *,
         exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
+        **kwargs,
     ) -> None:
-        super().__init__()
-        if not isinstance(loss, LossModule) or not isinstance(constraint, CostConstraint):
-            raise ValueError("ConstrainedLoss takes a torchrl LossModule and a CostConstraint.")
-        action_key = constraint.tensor_keys.action
-        if action_key not in actor_network.out_keys:
-            raise ValueError(
-                f"the actor writes {actor_network.out_keys} but the constraint reads the action at {action_key!r}: "
-                "rename one with constraint.set_keys(action=...)."
-            )
-        self.loss, self.constraint, self.exploration_type = loss, constraint, exploration_type
-        self.__dict__["actor_network"] = actor_network
-        adopt_targets(self, loss)
-        adopt_targets(self, constraint)
+        super().__init__(*args, **kwargs)
+        if constraint is None:
+            raise ValueError("constraint must be a CostConstraint; got None.")
+        self.exploration_type = exploration_type
+        self._register_constraint(constraint)
+        self._check_action_key()
 
-    def _act(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with set_exploration_type(self.exploration_type):
-            return self.actor_network(tensordict.select(*self.actor_network.in_keys, strict=False).copy())
+    def _check_action_key(self) -> None:
+        action_key = self.tensor_keys.action
+        if action_key not in self.actor_network.out_keys:
+            raise ValueError(
+                f"the actor writes {self.actor_network.out_keys} but the constraint reads the action at "
+                f"{action_key!r}: rename one with loss.set_keys(action=...)."
+            )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        super()._forward_value_estimator_keys(**kwargs)
+        if getattr(self, "constraint", None) is not None:
+            self._check_action_key()
+
+    def _constraint_out_keys(self) -> list[str]:
+        return [*self.constraint.out_keys, "actor_coefficient"]
+
+    def _act(self, tensordict: TensorDictBase) -> Tensor:
+        actor_input = tensordict.select(*self.actor_network.in_keys, strict=False).copy()
+        with set_exploration_type(self.exploration_type), self.actor_network_params.to_module(self.actor_network):
+            return self.actor_network(actor_input).get(self.tensor_keys.action)
 
     @validation(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        out = self.loss(tensordict.copy())
-        action_key = self.constraint.tensor_keys.action
+        out = super().forward(tensordict.copy())
+        action_key = self.tensor_keys.action
+        critic_batch = tensordict.copy()
         with torch.no_grad():
-            next_action = self._act(tensordict.get("next")).get(action_key)
-        constrained = tensordict.copy()
-        constrained.set(("next", action_key), next_action)
-        constraint_out = self.constraint(constrained)
-        acting = self._act(tensordict)
-        policy_input = tensordict.select(*self.constraint.cost_critic_network.in_keys, strict=False).copy()
-        policy_input.set(action_key, acting.get(action_key))
-        coefficient = self.constraint.actor_coefficient(constraint_out.get("risk"))
-        penalty = coefficient * self.constraint.risk_of(policy_input).mean()
-        out.set("loss_actor", out.get("loss_actor") + penalty)
-        return out.update(constraint_out)
+            critic_batch.set(("next", action_key), self._act(tensordict.get("next")))
+        prediction = self.cost_critic_prediction(tensordict)
+        with torch.no_grad():
+            risk_data = self.constraint.risk(*self.constraint.cost_critic.mixture(prediction.detach()))
+        policy_input = tensordict.select(*self.cost_critic_network.in_keys, strict=False).copy()
+        policy_input.set(action_key, self._act(tensordict))
+        coefficient = self.constraint.actor_coefficient(risk_data)
+        out.set("loss_actor", out.get("loss_actor") + coefficient * self.risk_of(policy_input).mean())
+        terms = self.constraint_terms(
+            critic_batch, prediction, self.cost_critic_target(critic_batch, prediction), risk_data
+        )
+        return out.update({**terms, "actor_coefficient": coefficient})
+
+
+@functools.cache
+def constrained(loss_class: type[LossModule]) -> type[LossModule]:
+    """The subclass of a TorchRL loss class that takes a ``constraint=`` (see :class:`ConstrainedLoss`), e.g.::
+
+    loss = constrained(TD3Loss)(actor, qvalue, action_spec=spec, constraint=make_constraint("gmm_ssac", ...))
+    updater = SoftUpdate(loss, tau=0.005)  # the reward critics' and the cost critic's targets
+    """
+    if not (isinstance(loss_class, type) and issubclass(loss_class, LossModule)):
+        raise ValueError(f"loss_class must be a torchrl LossModule class; got {loss_class!r}.")
+
+    @dataclass
+    class _AcceptedKeys(loss_class._AcceptedKeys, ConstrainedLoss._ConstraintKeys):
+        pass
+
+    _AcceptedKeys.__doc__ = f"{loss_class.__name__}'s keys and the constraint's (cost, risk_level)."
+    return type(
+        f"Constrained{loss_class.__name__}",
+        (ConstrainedLoss, loss_class),
+        {"_AcceptedKeys": _AcceptedKeys, "default_keys": _AcceptedKeys, "__module__": __name__},
+    )

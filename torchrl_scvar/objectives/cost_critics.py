@@ -175,7 +175,7 @@ class GMMCostCritic(CostCritic):
     """The GMM safety critic of GMM-SSAC (Section 3.2, Alg. 2).
 
     Its target is the Bellman-EM mixture (:func:`~torchrl_scvar.bellman_em_target`) started from the current
-    prediction at (s, a), with the target critic's mixture at (s', a'). Two regressions (ERRATA 6):
+    prediction at (s, a), with the target critic's mixture at (s', a'). Two regressions (docs/paper_errata.md §6):
 
     - ``"parameters"`` (the paper, Alg. 2 step 11): ``sum_k (mu_k - mu*_k)^2 + (sigma_k - sigma*_k)^2 +
       (w_k - w*_k)^2``. The network then learns E[mu_k], E[sigma_k], E[w_k] over transitions separately, which
@@ -192,7 +192,7 @@ class GMMCostCritic(CostCritic):
       (mu* - mu)^2)] / E[w*]``: the pooled statistics. Squared errors on the raw statistics have the same
       minimiser but couple each weight to its component's location (``d(w mu)/d mu = w``): under gradient steps
       light components then hand their mass to their neighbours and the mixture collapses (measured on the
-      crash chain of ERRATA 6: one component of weight 0.97).
+      crash chain of docs/paper_errata.md §6: one component of weight 0.97).
 
     Args:
         network: writes ``loc``, ``scale``, ``weight`` ``[*batch, K]`` (in that order).

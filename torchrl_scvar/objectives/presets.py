@@ -58,6 +58,7 @@ from torchrl_scvar.risk import (
 
 __all__ = [
     "ALGORITHMS",
+    "ConstraintOptions",
     "PPO_ALGORITHMS",
     "Algorithm",
     "make_constraint",
@@ -118,7 +119,7 @@ ALGORITHMS: dict[str, Algorithm] = {
     "gmm_mc_cvar": Algorithm("GMM critic, Monte-Carlo CVaR of the mixture (App. E.1)", "gmm", "mc_cvar", alpha=0.5),
     "gmm_mixture_cvar": Algorithm("GMM critic, exact mixture CVaR", "gmm", "mixture_cvar", alpha=0.5),
     "gmm_max_cvar": Algorithm(
-        "GMM critic, max(SCVaR, mixture CVaR) (ERRATA 2)", "gmm", "max_scvar_mixture_cvar", alpha=0.5
+        "GMM critic, max(SCVaR, mixture CVaR) (docs/paper_errata.md §2)", "gmm", "max_scvar_mixture_cvar", alpha=0.5
     ),
     "gmm_adaptive_alpha": Algorithm(
         "GMM-SSAC with a state-dependent alpha(s) from an actor head (App. E.6)",
@@ -175,66 +176,95 @@ def make_risk(
     return MaxRisk(SCVaR(alpha, weight_floor=weight_floor), MixtureCVaR(alpha))
 
 
+@dataclass(frozen=True)
+class ConstraintOptions:
+    """The settings of a preset's constraint that a user may change, one object (the recipes fill it from their
+    ``loss`` and ``network`` sections). ``None`` means the preset's own value.
+
+    Attributes:
+        alpha: the risk level (tail probability) of CVaR-type risks; None: the preset's.
+        hidden: the cost critic's hidden layer sizes.
+        num_components, regression, blend, num_samples, em_iters, sampling, min_scale: the GMM critic's K, its
+            regression (``"parameters"``, the paper, or ``"moments"``), and Bellman-EM's beta, M, iterations and
+            sampling method (:class:`~torchrl_scvar.objectives.GMMCostCritic`).
+        loc_range: where the GMM head spreads its initial locations; None: ``(0, max_cost / (1 - gamma))``, the
+            range of discounted cost returns when each step costs at most ``max_cost``.
+        ensemble_size: CAL's number of cost critics.
+        ucb_k: the UCB's number of standard deviations (CAL, gmm_cal).
+        weight_floor: SCVaR leaves out components lighter than this (0: the paper).
+        mc_samples: samples of the Monte-Carlo CVaR.
+        augmented_scale: WC-SAC's damp_scale, CAL's c; None: the preset's.
+        lagrange_init, fixed_lagrange: kappa at the start, and whether it stays there.
+    """
+
+    alpha: float | None = None
+    hidden: tuple[int, ...] = (256, 256)
+    num_components: int = 4
+    regression: str = "parameters"
+    blend: float = 0.6
+    num_samples: int = 500
+    em_iters: int = 1
+    sampling: str = "allocate"
+    min_scale: float = DEFAULT_MIN_SCALE
+    loc_range: tuple[float, float] | None = None
+    max_cost: float = 1.0
+    ensemble_size: int = 4
+    ucb_k: float = 0.5
+    weight_floor: float = 0.0
+    mc_samples: int = 5000
+    augmented_scale: float | None = None
+    lagrange_init: float = math.log(2.0)
+    fixed_lagrange: bool = False
+
+    def __post_init__(self) -> None:
+        check_choice(self.regression, "regression", REGRESSIONS)
+        check_positive_int(self.num_components, "num_components")
+        check_positive_int(self.ensemble_size, "ensemble_size")
+        if not self.max_cost > 0:
+            raise ValueError(f"max_cost must be > 0; got {self.max_cost}.")
+        if self.alpha is not None:
+            check_probability(self.alpha, "alpha")
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        if self.loc_range is not None:
+            object.__setattr__(self, "loc_range", tuple(float(value) for value in self.loc_range))
+
+
 def make_constraint(
     algorithm: str,
     in_features: int,
     threshold: float,
     *,
     gamma: float = 0.99,
-    alpha: float | None = None,
-    hidden: Sequence[int] = (256, 256),
-    num_components: int = 4,
-    regression: str = "parameters",
-    blend: float = 0.6,
-    num_samples: int = 500,
-    em_iters: int = 1,
-    sampling: str = "allocate",
-    min_scale: float = DEFAULT_MIN_SCALE,
-    loc_range: tuple[float, float] | None = None,
-    max_cost: float = 1.0,
-    ensemble_size: int = 4,
-    ucb_k: float = 0.5,
-    weight_floor: float = 0.0,
-    mc_samples: int = 5000,
-    augmented_scale: float | None = None,
-    lagrange_init: float = math.log(2.0),
-    fixed_lagrange: bool = False,
+    options: ConstraintOptions | None = None,
     cost_critic_network: TensorDictModule | None = None,
     in_keys: Sequence = ("observation", "action"),
 ) -> CostConstraint | None:
     """The :class:`CostConstraint` of a preset (``None`` for ``"sac"``), with a fresh cost critic network over
-    ``in_features`` inputs unless ``cost_critic_network`` is given.
-
-    ``loc_range`` spreads the GMM head's initial locations (default ``(0, max_cost / (1 - gamma))``, the range
-    of discounted cost returns when each step costs at most ``max_cost``). ``augmented_scale`` overrides the
-    preset's (WC-SAC's damp_scale, CAL's c).
-    """
+    ``in_features`` inputs unless ``cost_critic_network`` is given. ``options``: the preset's settings a user
+    changes (default :class:`ConstraintOptions`)."""
     spec = check_algorithm(algorithm)
     if not spec.constrained:
         return None
-    check_choice(regression, "regression", REGRESSIONS)
-    check_positive_int(num_components, "num_components")
-    check_positive_int(ensemble_size, "ensemble_size")
-    if not max_cost > 0:
-        raise ValueError(f"max_cost must be > 0; got {max_cost}.")
-    alpha = spec.alpha if alpha is None else alpha
+    options = ConstraintOptions() if options is None else options
+    alpha = spec.alpha if options.alpha is None else options.alpha
     risk = make_risk(
         spec.risk,
         alpha,
-        ucb_k=ucb_k,
+        ucb_k=options.ucb_k,
         ucb_correction=1 if spec.cost_critic == "ensemble" else 0,
-        mc_samples=mc_samples,
-        weight_floor=weight_floor,
+        mc_samples=options.mc_samples,
+        weight_floor=options.weight_floor,
     )
+    loc_range = options.loc_range
     if loc_range is None:
-        loc_range = (0.0, max_cost / (1 - gamma) if gamma < 1 else max_cost * 100)
+        loc_range = (0.0, options.max_cost / (1 - gamma) if gamma < 1 else options.max_cost * 100)
     network = cost_critic_network or make_cost_critic(
         spec.cost_critic,
         in_features,
-        hidden,
-        num_components=num_components,
+        options.hidden,
+        num_components=options.num_components,
         loc_range=loc_range,
-        min_scale=min_scale,
+        min_scale=options.min_scale,
         in_keys=in_keys,
     )
     if spec.cost_critic == "scalar":
@@ -242,25 +272,25 @@ def make_constraint(
     elif spec.cost_critic == "gaussian":
         critic = GaussianCostCritic(network)
     elif spec.cost_critic == "ensemble":
-        critic = EnsembleCostCritic(network, num_members=ensemble_size)
+        critic = EnsembleCostCritic(network, num_members=options.ensemble_size)
     else:
         critic = GMMCostCritic(
             network,
-            num_components,
-            blend=blend,
-            num_samples=num_samples,
-            em_iters=em_iters,
-            method=sampling,
-            regression=regression,
-            min_scale=min_scale,
+            options.num_components,
+            blend=options.blend,
+            num_samples=options.num_samples,
+            em_iters=options.em_iters,
+            method=options.sampling,
+            regression=options.regression,
+            min_scale=options.min_scale,
         )
     return CostConstraint(
         critic,
         risk,
         threshold,
-        lagrange=LagrangeMultiplier(lagrange_init, spec.lagrange, fixed=fixed_lagrange),
+        lagrange=LagrangeMultiplier(options.lagrange_init, spec.lagrange, fixed=options.fixed_lagrange),
         gamma=gamma,
-        augmented_scale=spec.augmented_scale if augmented_scale is None else augmented_scale,
+        augmented_scale=spec.augmented_scale if options.augmented_scale is None else options.augmented_scale,
         nonnegative_coefficient=spec.nonnegative_coefficient,
         adaptive_risk_level=spec.adaptive_risk_level,
     )
@@ -275,8 +305,8 @@ def make_safe_sac_loss(
     action_dim: int,
     threshold: float = 0.0,
     gamma: float = 0.99,
+    options: ConstraintOptions | None = None,
     sac_kwargs: dict | None = None,
-    **constraint_kwargs,
 ) -> SafeSACLoss:
     """The :class:`SafeSACLoss` of a preset (see the module's table), its value estimator set to ``gamma``.
 
@@ -287,10 +317,10 @@ def make_safe_sac_loss(
         observation_dim, action_dim: sizes of the (s, a) cost critic's inputs.
         threshold: the per-step threshold d (Eq. 19).
         gamma: discount of rewards and costs.
+        options: the constraint's settings (:class:`ConstraintOptions`).
         sac_kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments.
-        **constraint_kwargs: see :func:`make_constraint`.
     """
-    constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, **constraint_kwargs)
+    constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, options=options)
     loss = SafeSACLoss(actor_network, qvalue_network, constraint, **(sac_kwargs or {}))
     loss.make_value_estimator(gamma=gamma)
     return loss
@@ -307,16 +337,15 @@ def make_safe_ppo_loss(
     gae_lambda: float = 0.95,
     dual_signal: str = "states",
     cost_limit: float | None = None,
+    options: ConstraintOptions | None = None,
     ppo_kwargs: dict | None = None,
-    **constraint_kwargs,
 ) -> SafePPOLoss:
     """The :class:`SafePPOLoss` of a PPO preset (``ppo``, ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``), its value
-    estimator GAE(gamma, gae_lambda); the cost critic is over states. See :func:`make_constraint` for
-    ``constraint_kwargs``."""
+    estimator GAE(gamma, gae_lambda); the cost critic is over states. ``options``: see :class:`ConstraintOptions`."""
     if algorithm not in PPO_ALGORITHMS:
         raise ValueError(f"unknown PPO algorithm {algorithm!r}; known: {sorted(PPO_ALGORITHMS)}.")
     constraint = make_constraint(
-        algorithm, observation_dim, threshold, gamma=gamma, in_keys=("observation",), **constraint_kwargs
+        algorithm, observation_dim, threshold, gamma=gamma, options=options, in_keys=("observation",)
     )
     loss = SafePPOLoss(
         actor_network,

@@ -37,14 +37,14 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from torchrl_scvar._validation import check_choice, validation
-from torchrl_scvar.objectives.constraint import CostConstraint, adopt_targets
+from torchrl_scvar.objectives.constraint import ConstraintHost, CostConstraint
 
 __all__ = ["DUAL_SIGNALS", "SafePPOLoss"]
 
 DUAL_SIGNALS = ("states", "initial", "episode_cost")
 
 
-class SafePPOLoss(ClipPPOLoss):
+class SafePPOLoss(ConstraintHost, ClipPPOLoss):
     """TorchRL's :class:`~torchrl.objectives.ClipPPOLoss` on the penalised advantage of a :class:`CostConstraint`
     over states (see the module docstring). Without a constraint it is exactly ``ClipPPOLoss``.
 
@@ -64,9 +64,12 @@ class SafePPOLoss(ClipPPOLoss):
 
     @dataclass
     class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
-        """``ClipPPOLoss``'s keys, and ``cost_advantage`` and ``cost_target`` (written by :meth:`compute_advantages`),
-        ``is_init`` (first steps) and ``episode_cost`` (read under ``"next"``)."""
+        """``ClipPPOLoss``'s keys, and ``cost`` (the per-step cost, read under ``"next"``), ``cost_advantage`` and
+        ``cost_target`` (written by :meth:`compute_advantages`), ``is_init`` (first steps), ``episode_cost`` (read
+        under ``"next"``) and ``risk_level`` (unused: PPO's risk level is the measure's own)."""
 
+        cost: NestedKey = "cost"
+        risk_level: NestedKey = "risk_level"
         cost_advantage: NestedKey = "cost_advantage"
         cost_target: NestedKey = "cost_target"
         is_init: NestedKey = "is_init"
@@ -88,19 +91,11 @@ class SafePPOLoss(ClipPPOLoss):
         check_choice(dual_signal, "dual_signal", DUAL_SIGNALS)
         if dual_signal == "episode_cost" and cost_limit is None:
             raise ValueError("dual_signal='episode_cost' needs the episodic cost_limit D.")
-        if constraint is not None and not isinstance(constraint, CostConstraint):
-            raise ValueError(f"constraint must be a CostConstraint; got {type(constraint).__name__}.")
-        if constraint is not None and constraint.tensor_keys.action in constraint.cost_critic_network.in_keys:
-            raise ValueError("SafePPOLoss's cost critic is over states: build it with in_keys=['observation'].")
         super().__init__(actor_network, critic_network, **kwargs)
-        self.constraint, self.dual_signal, self.cost_limit, self.gae_lambda = (
-            constraint,
-            dual_signal,
-            cost_limit,
-            gae_lambda,
-        )
-        if constraint is not None:
-            adopt_targets(self, constraint)
+        self.dual_signal, self.cost_limit, self.gae_lambda = dual_signal, cost_limit, gae_lambda
+        self._register_constraint(constraint)
+        if constraint is not None and self.tensor_keys.action in self.cost_critic_network.in_keys:
+            raise ValueError("SafePPOLoss's cost critic is over states: build it with in_keys=['observation'].")
 
     @torch.no_grad()
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -116,15 +111,15 @@ class SafePPOLoss(ClipPPOLoss):
             return tensordict
         constraint = self.constraint
         with validation(False):
-            prediction = constraint.predict(tensordict)
+            prediction = self.cost_critic_prediction(tensordict)
             risk = constraint.risk(*constraint.cost_critic.mixture(prediction)).unsqueeze(-1)
-            next_risk = constraint.risk_of(tensordict.get("next")).unsqueeze(-1)
-            target = constraint.cost_critic_target(tensordict, prediction)
+            next_risk = self.risk_of(tensordict.get("next")).unsqueeze(-1)
+            target = self.cost_critic_target(tensordict, prediction)
         tensordict.set(
             self.tensor_keys.cost_target,
             TensorDict({str(index): part for index, part in enumerate(target)}, batch_size=tensordict.batch_size),
         )
-        keys = constraint.tensor_keys
+        keys = self.tensor_keys
         advantage, _ = generalized_advantage_estimate(
             constraint.gamma,
             self.gae_lambda,
@@ -138,14 +133,14 @@ class SafePPOLoss(ClipPPOLoss):
         tensordict.set(self.tensor_keys.cost_advantage, advantage)
         return tensordict
 
-    def _dual_risk(self, tensordict: TensorDictBase, risk: Tensor) -> Tensor | None:
+    def _dual_risk(self, tensordict: TensorDictBase, risk: Tensor) -> Tensor:
+        """What the dual weight learns from, by ``dual_signal`` (possibly empty: no first state, no episode end)."""
         if self.dual_signal == "states":
             return risk
         if self.dual_signal == "initial":
-            first = tensordict.get(self.tensor_keys.is_init).squeeze(-1)
-            return risk[first] if bool(first.any()) else None
+            return risk[tensordict.get(self.tensor_keys.is_init).squeeze(-1)]
         done = tensordict.get(("next", "done")).squeeze(-1)
-        return tensordict.get(("next", self.tensor_keys.episode_cost)).squeeze(-1)[done] if bool(done.any()) else None
+        return tensordict.get(("next", self.tensor_keys.episode_cost)).squeeze(-1)[done]
 
     @validation(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -164,23 +159,18 @@ class SafePPOLoss(ClipPPOLoss):
         penalised.set(self.tensor_keys.advantage, advantage / (1 + kappa))
         # PPO's own terms first, in ClipPPOLoss's order (and random draws): with kappa = 0 they equal ClipPPOLoss's.
         out = super().forward(penalised)
-        prediction = constraint.predict(tensordict)
+        prediction = self.cost_critic_prediction(tensordict)
         stored = tensordict.get(self.tensor_keys.cost_target)
         target = tuple(stored.get(str(index)) for index in range(len(stored.keys())))
-        loss_cost_critic = constraint.cost_critic_loss(tensordict, prediction, target).mean()
         with torch.no_grad():
-            mixture = constraint.cost_critic.mixture(prediction.detach())
-            risk = constraint.risk(*mixture)
-        dual_risk = self._dual_risk(tensordict, risk)
-        threshold = self.cost_limit if self.dual_signal == "episode_cost" else constraint.threshold
-        loss_lagrange = (
-            constraint.lagrange.loss(dual_risk, threshold) if dual_risk is not None else constraint.lagrange() * 0.0
+            risk = constraint.risk(*constraint.cost_critic.mixture(prediction.detach()))
+        return out.update(
+            self.constraint_terms(
+                tensordict,
+                prediction,
+                target,
+                risk,
+                dual_risk=self._dual_risk(tensordict, risk),
+                dual_threshold=self.cost_limit if self.dual_signal == "episode_cost" else None,
+            )
         )
-        out.update(
-            {
-                "loss_cost_critic": loss_cost_critic,
-                "loss_lagrange": loss_lagrange,
-                **constraint.diagnostics(mixture, risk),
-            }
-        )
-        return out

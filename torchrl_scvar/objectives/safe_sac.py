@@ -2,40 +2,54 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
+from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 from torchrl.objectives.sac import compute_rsample_log_prob
 
 from torchrl_scvar._validation import validation
-from torchrl_scvar.objectives.constraint import CostConstraint, adopt_targets
+from torchrl_scvar.objectives.constraint import ConstraintHost, CostConstraint
 
 __all__ = ["SafeSACLoss"]
 
 
-class SafeSACLoss(SACLoss):
+class SafeSACLoss(ConstraintHost, SACLoss):
     """TorchRL's SAC (twin Q, auto-tuned temperature, soft targets) whose actor minimises Eq. 21,
 
         ``lambda * log pi(a|s) - (min_i Q_i(s, a) - coefficient * Risk(s, a))``,  ``a ~ pi(.|s)`` reparameterised,
 
-    with the risk, the cost critic and the dual weight of a :class:`CostConstraint` (``coefficient`` is kappa for
-    GMM-SSAC). Without a constraint it is exactly :class:`torchrl.objectives.SACLoss`.
+    with the risk and the dual weight of a :class:`CostConstraint` (``coefficient`` is kappa for GMM-SSAC) and a
+    cost critic this loss owns, as it owns its Q critics. Without a constraint it is exactly
+    :class:`torchrl.objectives.SACLoss`.
 
-    Output: SAC's ``loss_actor``, ``loss_qvalue``, ``loss_alpha``, ``alpha``, ``entropy``, and with a constraint
-    ``loss_cost_critic``, ``loss_lagrange``, ``risk`` (mean over the batch's own actions), ``kappa``,
-    ``actor_coefficient`` and, for GMM critics, ``cost_weight_mean`` and ``risk_component_histogram`` ``[K]``.
-    Every ``loss_*`` term reaches only its own parameters, so their sum can be minimised in one backward pass with
-    one optimizer (or one per group, with their own learning rates). One ``SoftUpdate(loss)`` updates the
-    reward critics' and the cost critic's targets.
+    Output (``out_keys``): SAC's ``loss_actor``, ``loss_qvalue``, ``loss_alpha``, ``alpha``, ``entropy``, and with
+    a constraint ``loss_cost_critic``, ``loss_lagrange``, ``risk`` (mean over the batch's own actions), ``kappa``,
+    ``actor_coefficient``, for GMM critics ``cost_weight_mean`` and ``risk_component_histogram`` ``[K]``, and for
+    an adaptive risk level ``risk_level``. Every ``loss_*`` term reaches only its own parameters, so their sum can
+    be minimised in one backward pass with one optimizer (or one per group, with their own learning rates). One
+    ``SoftUpdate(loss)`` updates the reward critics' and the cost critic's targets.
 
     Args:
         actor_network, qvalue_network: as for :class:`~torchrl.objectives.SACLoss`.
-        constraint: the cost critic, risk measure and dual weight; ``None`` for plain SAC.
+        constraint: the cost critic kind, risk measure and dual weight; ``None`` for plain SAC.
         **kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments (version 2 only: no value network).
     """
+
+    @dataclass
+    class _AcceptedKeys(SACLoss._AcceptedKeys):
+        """``SACLoss``'s keys, and ``cost`` (the per-step cost, read under ``"next"``) and ``risk_level`` (the
+        adaptive-alpha actor's per-sample tail level)."""
+
+        cost: NestedKey = "cost"
+        risk_level: NestedKey = "risk_level"
+
+    default_keys = _AcceptedKeys
 
     def __init__(
         self,
@@ -46,39 +60,27 @@ class SafeSACLoss(SACLoss):
     ) -> None:
         if kwargs.get("value_network") is not None:
             raise ValueError("SafeSACLoss is SAC version 2: pass no value_network.")
-        if constraint is not None:
-            if not isinstance(constraint, CostConstraint):
-                raise ValueError(f"constraint must be a CostConstraint; got {type(constraint).__name__}.")
-            if kwargs.get("reduction", "mean") not in ("mean", "sum", None):
-                raise ValueError("SafeSACLoss with a constraint supports reduction 'mean' or 'sum'.")
+        if constraint is not None and kwargs.get("reduction", "mean") not in ("mean", "sum", None):
+            raise ValueError("SafeSACLoss with a constraint supports reduction 'mean' or 'sum'.")
         super().__init__(actor_network, qvalue_network, **kwargs)
-        self.constraint = constraint
+        self._register_constraint(constraint)
         if constraint is not None:
             actor_keys = getattr(actor_network, "out_keys", [])
-            if constraint.adaptive_risk_level and constraint.tensor_keys.risk_level not in actor_keys:
+            if constraint.adaptive_risk_level and self.tensor_keys.risk_level not in actor_keys:
                 raise ValueError(
-                    f"an adaptive risk level is read at {constraint.tensor_keys.risk_level!r}, which the actor "
+                    f"an adaptive risk level is read at {self.tensor_keys.risk_level!r}, which the actor "
                     f"does not write (its outputs: {actor_keys}); build it with "
                     "make_actor(..., risk_level_head=True)."
                 )
-            adopt_targets(self, constraint)
 
-    @property
-    def out_keys(self):
-        keys = list(super().out_keys)
-        if self.constraint is not None:
-            keys += ["loss_cost_critic", "loss_lagrange", "risk", "kappa", "actor_coefficient"]
-        return keys
-
-    @out_keys.setter
-    def out_keys(self, values):
-        self._out_keys = values
+    def _constraint_out_keys(self) -> list[str]:
+        return [*self.constraint.out_keys, "actor_coefficient"]
 
     def actor_loss(
-        self, tensordict: TensorDictBase, mixture_data: tuple[Tensor, Tensor, Tensor] | None = None
+        self, tensordict: TensorDictBase, prediction: TensorDictBase | None = None
     ) -> tuple[Tensor, dict[str, Tensor]]:
-        """SAC's actor loss with the risk penalty of Eq. 21. ``mixture_data``: the cost critic's (detached)
-        mixture at the batch's own actions, if already computed."""
+        """SAC's actor loss with the risk penalty of Eq. 21. ``prediction``: the cost critic's output at the
+        batch's own actions (:meth:`cost_critic_prediction`), if already computed."""
         if self.constraint is None:
             return super().actor_loss(tensordict)
         constraint = self.constraint
@@ -90,49 +92,32 @@ class SafeSACLoss(SACLoss):
         ):
             distribution = self.actor_network.get_dist(actor_input)
             action, log_prob = compute_rsample_log_prob(distribution)
-        risk_level = actor_input.get(constraint.tensor_keys.risk_level) if constraint.adaptive_risk_level else None
+        risk_level = actor_input.get(self.tensor_keys.risk_level) if constraint.adaptive_risk_level else None
 
         with torch.no_grad():
-            if mixture_data is None:
-                mixture_data = constraint.cost_distribution(tensordict)
+            if prediction is None:
+                prediction = self.cost_critic_prediction(tensordict)
+            mixture_data = constraint.cost_critic.mixture(prediction.detach())
             risk_data = constraint.risk(*mixture_data, alpha=None if risk_level is None else risk_level.detach())
-        critic_input = tensordict.select(
-            *self.qvalue_network.in_keys, *constraint.cost_critic_network.in_keys, strict=False
-        )
+        critic_input = tensordict.select(*self.qvalue_network.in_keys, *self.cost_critic_network.in_keys, strict=False)
         critic_input.set(self.tensor_keys.action, action)
         qvalue = self._vmap_qnetworkN0(
             critic_input.select(*self.qvalue_network.in_keys, strict=False), self._cached_detached_qvalue_params
         )
         min_qvalue = qvalue.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
         coefficient = constraint.actor_coefficient(risk_data)
-        risk_policy = constraint.risk_of(critic_input, risk_level)
+        risk_policy = self.risk_of(critic_input, risk_level)
         loss_actor = self._alpha * log_prob - (min_qvalue - coefficient * risk_policy)
         loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
         return loss_actor, {
             "log_prob": log_prob.detach(),
-            "mixture_data": mixture_data,
             "risk_data": risk_data,
             "coefficient": coefficient,
             "risk_level": risk_level,
         }
 
-    @validation(False)
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.constraint is None:
-            return super().forward(tensordict)
-        constraint = self.constraint
-        # SAC's own terms first, in SACLoss's order (and random draws): with kappa = 0 they equal SACLoss's.
-        loss_qvalue, value_metadata = self.qvalue_v2_loss(tensordict)
-        # One critic pass at the batch's actions serves its regression, the dual and the diagnostics.
-        prediction = constraint.predict(tensordict)
-        loss_actor, actor_metadata = self.actor_loss(tensordict, constraint.cost_critic.mixture(prediction.detach()))
-        weights = self._maybe_get_priority_weight(tensordict)
-        loss_alpha = self._reduce_loss(
-            self._alpha_loss(log_prob=actor_metadata["log_prob"]), tensordict=tensordict, weights=weights
-        )
-        tensordict.set(self.tensor_keys.priority, value_metadata["td_error"])
-
-        critic_batch = tensordict.copy()
+    def _next_action(self, tensordict: TensorDictBase) -> Tensor:
+        """a' ~ pi(.|s'), without gradient: the cost critic's bootstrap action."""
         with (
             torch.no_grad(),
             set_exploration_type(ExplorationType.RANDOM),
@@ -140,23 +125,41 @@ class SafeSACLoss(SACLoss):
         ):
             next_input = tensordict.get("next").select(*self.actor_network.in_keys, strict=False).copy()
             next_action, _ = compute_rsample_log_prob(self.actor_network.get_dist(next_input))
-        critic_batch.set(("next", constraint.tensor_keys.action), next_action)
-        loss_cost_critic = self._reduce_loss(
-            constraint.cost_critic_loss(critic_batch, prediction), tensordict=tensordict, weights=weights
-        )
+        return next_action
 
-        risk_data, risk_level = actor_metadata["risk_data"], actor_metadata["risk_level"]
+    @validation(False)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.constraint is None:
+            return super().forward(tensordict)
+        # SAC's own terms first, in SACLoss's order (and random draws): with kappa = 0 they equal SACLoss's.
+        loss_qvalue, value_metadata = self.qvalue_v2_loss(tensordict)
+        # One critic pass at the batch's actions serves its regression, the dual and the diagnostics.
+        prediction = self.cost_critic_prediction(tensordict)
+        loss_actor, actor_metadata = self.actor_loss(tensordict, prediction)
+        weights = self._maybe_get_priority_weight(tensordict)
+        loss_alpha = self._reduce_loss(
+            self._alpha_loss(log_prob=actor_metadata["log_prob"]), tensordict=tensordict, weights=weights
+        )
+        tensordict.set(self.tensor_keys.priority, value_metadata["td_error"])
+
+        critic_batch = tensordict.copy()
+        critic_batch.set(("next", self.tensor_keys.action), self._next_action(tensordict))
+        risk_level = actor_metadata["risk_level"]
+        terms = self.constraint_terms(
+            critic_batch,
+            prediction,
+            self.cost_critic_target(critic_batch, prediction),
+            actor_metadata["risk_data"],
+            risk_level=None if risk_level is None else risk_level.detach(),
+            weights=weights,
+        )
         out = {
             "loss_actor": loss_actor,
             "loss_qvalue": loss_qvalue,
             "loss_alpha": loss_alpha,
-            "loss_cost_critic": loss_cost_critic,
-            "loss_lagrange": constraint.lagrange_loss(risk_data),
             "alpha": self._alpha,
             "entropy": -actor_metadata["log_prob"].mean(),
             "actor_coefficient": actor_metadata["coefficient"],
-            **constraint.diagnostics(
-                actor_metadata["mixture_data"], risk_data, None if risk_level is None else risk_level.detach()
-            ),
+            **terms,
         }
         return TensorDict(out, batch_size=[])

@@ -1,78 +1,32 @@
-"""What the SAC and PPO recipes share: run directories and resume, evaluation, episode statistics, logging and the
-progress bar."""
+"""Pieces of a run (:class:`~torchrl_scvar.training.run.Run`): evaluation, episode statistics, logging, safe stops
+and the progress bar."""
 
 from __future__ import annotations
 
 import random
 import signal
 import sys
-import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_scvar.envs import env_info, make_env
+from torchrl_scvar.envs import make_env
 
 __all__ = [
     "ProgressBar",
-    "launch",
     "episode_statistics",
     "evaluate",
     "log_scalars",
-    "prepare_run",
     "seed_everything",
-    "safe_point",
     "stop_at_safe_points",
+    "stop_requested",
     "trim_logs",
 ]
-
-CONFIG_FILE = "config.yaml"
-
-
-def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[DictConfig, Path, bool]:
-    """The run's configuration and directory, and whether it resumes.
-
-    With ``resume=<run dir>`` the configuration stored in that directory is used, with this invocation's
-    command-line overrides (but ``resume``) on top; otherwise the directory is ``run_dir`` or
-    ``runs/<algorithm>-<env>-s<seed>-<time>``, and the configuration is stored there.
-    """
-    if config.resume:
-        run_dir = Path(config.resume)
-        stored = run_dir / CONFIG_FILE
-        if not stored.is_file():
-            raise FileNotFoundError(f"resume={config.resume!r}: no {CONFIG_FILE} there; is it a run directory?")
-        config = OmegaConf.merge(
-            OmegaConf.load(stored), OmegaConf.from_dotlist([o for o in overrides if not o.startswith("resume=")])
-        )
-        config.resume = str(run_dir)
-        return config, run_dir, True
-    name = f"{config.algorithm}-{config.env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
-    run_dir = Path(config.run_dir) if config.run_dir else Path("runs") / name
-    run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(config, run_dir / CONFIG_FILE)
-    return config, run_dir, False
-
-
-def launch(run, config: DictConfig) -> None:
-    """What a recipe's ``main`` does: :func:`run` the configuration with the command-line overrides; a bad
-    configuration exits with its message (no traceback), a finished run prints its summary."""
-    import sys
-
-    from hydra.core.hydra_config import HydraConfig
-
-    from torchrl_scvar.training.config import ConfigError
-
-    try:
-        summary = run(config, HydraConfig.get().overrides.task)
-    except ConfigError as error:
-        sys.exit(str(error))
-    print(" ".join(f"{key}={value:.4g}" for key, value in summary.items()))
 
 
 def seed_everything(seed: int) -> None:
@@ -112,12 +66,11 @@ def _take(next_data: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
     return flat[rows, index.reshape(-1)]
 
 
-def evaluate(config: Mapping, policy, episodes: int, seed: int) -> dict[str, float]:
-    """Deterministic test episodes on a fresh env: mean episode reward and cost, and the cost-limit violation rate.
-    The batched RiskToy env runs all episodes at once; other envs run them one after another."""
-    info = env_info(config["env"])
-    horizon = info.horizon if config["horizon"] is None else int(config["horizon"])
-    cost_limit = info.cost_limit if config["cost_limit"] is None else float(config["cost_limit"])
+def evaluate(settings, policy, episodes: int, seed: int) -> dict[str, float]:
+    """Deterministic test episodes on a fresh env: mean episode reward and cost, and the cost-limit violation rate
+    (``settings``: the run's :class:`~torchrl_scvar.training.config.Settings`, for its horizon and cost limit). The
+    batched RiskToy env runs all episodes at once; other envs run them one after another."""
+    config, horizon, cost_limit = settings.config, settings.horizon, settings.cost_limit
     batched = config["env"] == "RiskToy"
     env = make_env(config["env"], seed=seed, device=config["env_device"], num_envs=episodes if batched else 1)
     ends = []
@@ -154,8 +107,8 @@ _stop_requests: list[int] = []
 def stop_at_safe_points():
     """Within the block SIGINT (Ctrl-C) and SIGTERM (a scheduler's stop) do not raise where they land, which can be
     the middle of an optimizer step or a replay-buffer write (or inside tensordict's ``to_module`` context, which
-    turns any exception raised in it into a RuntimeError): the first one is remembered, and :func:`safe_point`
-    raises KeyboardInterrupt at the next safe point (between gradient steps and between batches), so the run
+    turns any exception raised in it into a RuntimeError): the first one is remembered, :func:`stop_requested`
+    tells the loop at its next safe point (between gradient steps and between batches), and the run stops there and
     checkpoints a consistent state. A second signal raises at once. (kill -9 cannot be caught: the last checkpoint
     is what survives.)"""
 
@@ -175,10 +128,9 @@ def stop_at_safe_points():
         _stop_requests.clear()
 
 
-def safe_point() -> None:
-    """Raise KeyboardInterrupt if a stop was requested inside :func:`stop_at_safe_points`."""
-    if _stop_requests:
-        raise KeyboardInterrupt
+def stop_requested() -> bool:
+    """Whether a stop was requested inside :func:`stop_at_safe_points`."""
+    return bool(_stop_requests)
 
 
 class ProgressBar:

@@ -1,16 +1,25 @@
-"""Checks of a recipe configuration, all before any work starts: a bad name or an impossible number is reported at
-once, with the accepted values, not as a stack trace ten minutes into a run."""
+"""A recipe's configuration: checked before any work (every problem listed at once, with the accepted values), then
+resolved once, with the environment's facts, into the :class:`Settings` everything downstream reads.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 
-from torchrl_scvar.envs import ENVS
+from torchrl_scvar.envs import ENVS, EnvInfo
+from torchrl_scvar.objectives import (
+    ALGORITHMS,
+    DUAL_SIGNALS,
+    PPO_ALGORITHMS,
+    REGRESSIONS,
+    Algorithm,
+    ConstraintOptions,
+    discounted_threshold,
+)
+from torchrl_scvar.training.factories import COLLECTORS, LOGGERS, STORAGES
 
-__all__ = ["COLLECTORS", "LOGGERS", "ConfigError", "Number", "validate_config"]
-
-COLLECTORS = ("single", "multi_sync", "multi_async", "distributed", "ray")
-LOGGERS = ("csv", "tensorboard", "wandb")
+__all__ = ["RECIPES", "ConfigError", "Number", "Recipe", "Settings", "resolve_settings", "validate_config"]
 
 
 class ConfigError(ValueError):
@@ -56,6 +65,50 @@ COMMON_NUMBERS = {
     "network.hidden_size": Number(1, integer=True),
     "network.hidden_layers": Number(1, integer=True),
 }
+COMMON_CHOICES = {
+    "env": ENVS,
+    "collector.kind": COLLECTORS,
+    "logger.backend": LOGGERS,
+    "loss.regression": REGRESSIONS,
+}
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """What one recipe accepts beyond the common keys: its presets, numeric ranges and named choices."""
+
+    algorithms: Mapping[str, Algorithm]
+    numbers: Mapping[str, Number] = field(default_factory=dict)
+    choices: Mapping[str, object] = field(default_factory=dict)
+
+
+RECIPES = {
+    "sac_scvar": Recipe(
+        ALGORITHMS,
+        {
+            "collector.init_random_frames": Number(0, integer=True),
+            "replay_buffer.size": Number(1, integer=True),
+            "optim.batch_size": Number(1, integer=True),
+            "optim.utd_ratio": Number(0, open_low=True),
+            "optim.target_update_tau": Number(0, 1, open_low=True),
+        },
+        {"replay_buffer.storage": STORAGES},
+    ),
+    "ppo_scvar": Recipe(
+        PPO_ALGORITHMS,
+        {
+            "loss.clip_epsilon": Number(0, 1, open_low=True),
+            "loss.gae_lambda": Number(0, 1),
+            "loss.entropy_coeff": Number(0),
+            "loss.critic_coeff": Number(0),
+            "optim.num_epochs": Number(1, integer=True),
+            "optim.minibatch_size": Number(1, integer=True),
+            "optim.max_grad_norm": Number(0, open_low=True),
+            "optim.target_update_tau": Number(0, 1, open_low=True),
+        },
+        {"loss.dual_signal": DUAL_SIGNALS},
+    ),
+}
 
 
 def _get(config: Mapping, dotted: str):
@@ -67,29 +120,18 @@ def _get(config: Mapping, dotted: str):
     return value
 
 
-def validate_config(config: Mapping, algorithms: Mapping, numbers: Mapping[str, Number]) -> None:
-    """Raise :class:`ConfigError` listing every problem of a recipe configuration.
-
-    Args:
-        config: the recipe's configuration (a mapping, e.g. an OmegaConf ``DictConfig``).
-        algorithms: the presets the recipe accepts.
-        numbers: the recipe's own numeric keys and ranges, on top of the common ones.
-    """
+def validate_config(config: Mapping, recipe: Recipe) -> None:
+    """Raise :class:`ConfigError` listing every problem of a recipe configuration (a mapping, e.g. an OmegaConf
+    ``DictConfig``)."""
     problems = []
-    for key, accepted in (
-        ("algorithm", algorithms),
-        ("env", ENVS),
-        ("collector.kind", COLLECTORS),
-        ("logger.backend", LOGGERS),
-        ("loss.regression", ("parameters", "moments")),
-    ):
+    for key, accepted in {"algorithm": recipe.algorithms, **COMMON_CHOICES, **recipe.choices}.items():
         value = _get(config, key)
         if value not in accepted:
             problems.append(f"{key}={value!r} is not one of {sorted(accepted)}")
     for key in _get(config, "optim.lr"):
         problem = Number(0, open_low=True).problem(f"optim.lr.{key}", _get(config, f"optim.lr.{key}"))
         problems += [problem] if problem else []
-    for key, rule in {**COMMON_NUMBERS, **numbers}.items():
+    for key, rule in {**COMMON_NUMBERS, **recipe.numbers}.items():
         problem = rule.problem(key, _get(config, key))
         problems += [problem] if problem else []
     if not problems:
@@ -113,3 +155,50 @@ def validate_config(config: Mapping, algorithms: Mapping, numbers: Mapping[str, 
             )
     if problems:
         raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(problems))
+
+
+@dataclass(frozen=True)
+class Settings:
+    """A run's configuration resolved with its environment's facts: what every part of a run reads."""
+
+    config: Mapping
+    """The recipe configuration as stored in the run directory."""
+    algorithm: Algorithm
+    env: EnvInfo
+    cost_limit: float
+    """D: ``cost_limit``, else the env's."""
+    horizon: int
+    """T: ``horizon``, else the env's."""
+    threshold: float
+    """d: ``threshold``, else Eq. 19 from D, T and gamma."""
+    hidden: tuple[int, ...]
+    """The hidden layer sizes of every network."""
+    constraint: ConstraintOptions
+    """The preset's constraint settings from the ``loss`` section (the GMM head's ``loc_range`` defaults to the
+    env's range of discounted cost returns)."""
+
+
+def resolve_settings(config: Mapping) -> Settings:
+    """The :class:`Settings` of a validated recipe configuration."""
+    info = ENVS[config["env"]]
+    gamma = config["gamma"]
+    cost_limit = info.cost_limit if config["cost_limit"] is None else float(config["cost_limit"])
+    horizon = info.horizon if config["horizon"] is None else int(config["horizon"])
+    threshold = (
+        discounted_threshold(cost_limit, gamma, horizon) if config["threshold"] is None else float(config["threshold"])
+    )
+    hidden = (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
+    loss = config["loss"]
+    options = ConstraintOptions(
+        alpha=loss["alpha"],
+        hidden=hidden,
+        num_components=loss["num_components"],
+        regression=loss["regression"],
+        blend=loss["blend"],
+        num_samples=loss["num_samples"],
+        weight_floor=loss["weight_floor"],
+        augmented_scale=loss["augmented_scale"],
+        loc_range=tuple(loss["loc_range"] or (0.0, info.max_cost_return(gamma))),
+    )
+    algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
+    return Settings(config, algorithm, info, cost_limit, horizon, threshold, hidden, options)

@@ -1,6 +1,9 @@
-"""``make_*`` factories of the recipes: environments, collectors, replay buffer, agent, optimizer and logger.
+"""``make_*`` factories of the recipes: the losses with their networks, the optimizer, environments, collectors,
+replay buffer and logger.
 
-Each takes the recipe configuration (see ``recipes/config/``) and returns TorchRL objects.
+Each takes the recipe configuration (see ``recipes/config/``) or its resolved
+:class:`~torchrl_scvar.training.config.Settings` and returns TorchRL objects. The accepted values of the named
+choices (:data:`COLLECTORS`, :data:`STORAGES`, :data:`LOGGERS`) are the keys of the tables that build them.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ import signal
 import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
@@ -19,63 +23,101 @@ from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayB
 from torchrl.envs import EnvBase
 from torchrl.weight_update import SharedMemWeightSyncScheme
 
-from torchrl_scvar.envs import env_info, make_env
-from torchrl_scvar.risk import discounted_threshold
+from torchrl_scvar.envs import make_env
+from torchrl_scvar.modules import make_actor, make_qvalue, make_value
+from torchrl_scvar.objectives import SafePPOLoss, SafeSACLoss, make_safe_ppo_loss, make_safe_sac_loss
+
+if TYPE_CHECKING:
+    from torchrl_scvar.training.config import Settings
 
 __all__ = [
-    "constraint_options",
-    "cost_threshold",
-    "hidden_sizes",
+    "COLLECTORS",
+    "LOGGERS",
+    "STORAGES",
     "make_collector",
     "make_env_factory",
     "make_logger",
     "make_optimizer",
+    "make_ppo_loss",
     "make_replay_buffer",
+    "make_sac_loss",
+    "select_device",
 ]
 
 
-def hidden_sizes(config: Mapping) -> tuple[int, ...]:
-    return (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
+def make_sac_loss(settings: Settings, env: EnvBase) -> tuple[SafeSACLoss, torch.nn.Module]:
+    """The preset's :class:`~torchrl_scvar.objectives.SafeSACLoss` (with its networks, sized for ``env``) and the
+    actor that collects data."""
+    config = settings.config
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    action_spec = env.action_spec_unbatched
+    actor = make_actor(
+        observation_dim, action_spec, settings.hidden, risk_level_head=settings.algorithm.adaptive_risk_level
+    )
+    loss = make_safe_sac_loss(
+        config["algorithm"],
+        actor,
+        make_qvalue(observation_dim, action_spec.shape[-1], settings.hidden),
+        observation_dim=observation_dim,
+        action_dim=action_spec.shape[-1],
+        threshold=settings.threshold,
+        gamma=config["gamma"],
+        options=settings.constraint,
+        sac_kwargs={"loss_function": "l2", "alpha_init": config["loss"]["entropy_init"]},
+    )
+    return loss, actor
 
 
-def cost_threshold(config: Mapping) -> float:
-    """d: ``config.threshold`` if set, else Eq. 19 from the env's D and T (or ``cost_limit`` / ``horizon``)."""
-    if config["threshold"] is not None:
-        return float(config["threshold"])
-    info = env_info(config["env"])
-    cost_limit = info.cost_limit if config["cost_limit"] is None else config["cost_limit"]
-    horizon = info.horizon if config["horizon"] is None else config["horizon"]
-    return discounted_threshold(float(cost_limit), config["gamma"], int(horizon))
+def make_ppo_loss(settings: Settings, env: EnvBase) -> tuple[SafePPOLoss, torch.nn.Module]:
+    """The PPO preset's :class:`~torchrl_scvar.objectives.SafePPOLoss` (with its networks, sized for ``env``) and
+    the actor that collects data (recording its log-probabilities)."""
+    config, loss_config = settings.config, settings.config["loss"]
+    observation_dim = env.observation_spec["observation"].shape[-1]
+    actor = make_actor(observation_dim, env.action_spec_unbatched, settings.hidden, return_log_prob=True)
+    loss = make_safe_ppo_loss(
+        config["algorithm"],
+        actor,
+        make_value(observation_dim, settings.hidden),
+        observation_dim=observation_dim,
+        threshold=settings.threshold,
+        gamma=config["gamma"],
+        gae_lambda=loss_config["gae_lambda"],
+        dual_signal=loss_config["dual_signal"],
+        cost_limit=settings.cost_limit,
+        options=settings.constraint,
+        ppo_kwargs={
+            "clip_epsilon": loss_config["clip_epsilon"],
+            "entropy_coeff": loss_config["entropy_coeff"],
+            "critic_coeff": loss_config["critic_coeff"],
+            "loss_critic_type": "l2",
+        },
+    )
+    return loss, actor
 
 
-def constraint_options(config: Mapping) -> dict:
-    """The keyword arguments of :func:`~torchrl_scvar.objectives.make_constraint` that the ``loss`` section sets."""
-    loss = config["loss"]
-    return {
-        "hidden": hidden_sizes(config),
-        "alpha": loss["alpha"],
-        "num_components": loss["num_components"],
-        "regression": loss["regression"],
-        "blend": loss["blend"],
-        "num_samples": loss["num_samples"],
-        "weight_floor": loss["weight_floor"],
-        "augmented_scale": loss.get("augmented_scale"),
-        "loc_range": tuple(loss["loc_range"] or (0.0, env_info(config["env"]).max_cost_return(config["gamma"]))),
-    }
-
-
-def make_optimizer(config: Mapping, groups: list[tuple[str, list]], loss) -> torch.optim.Adam:
-    """One Adam over named parameter groups, each at its own learning rate ``optim.lr.<name>``; the constraint's
-    ``cost_critic`` and ``lagrange`` groups are added when ``loss`` has one. Adam adapts per parameter, so this is
-    the same as one optimizer per group."""
+def make_optimizer(config: Mapping, loss: SafeSACLoss | SafePPOLoss) -> torch.optim.Adam:
+    """One Adam over named parameter groups, each at its own learning rate ``optim.lr.<name>``: ``actor``,
+    ``critic`` (SAC's Q critics or PPO's value), ``alpha`` (SAC's temperature) and, with a constraint,
+    ``cost_critic`` and ``lagrange``. Adam adapts per parameter, so this is the same as one optimizer per group."""
+    critic = loss.qvalue_network_params if isinstance(loss, SafeSACLoss) else loss.critic_network_params
+    groups = {"actor": loss.actor_network_params, "critic": critic}
+    if isinstance(loss, SafeSACLoss):
+        groups["alpha"] = [loss.log_alpha]
     if loss.constraint is not None:
-        groups = [
-            *groups,
-            ("cost_critic", list(loss.constraint.cost_critic_network_params.values(True, True))),
-            ("lagrange", list(loss.constraint.lagrange.parameters())),
-        ]
+        groups["cost_critic"] = loss.cost_critic_network_params
+        groups["lagrange"] = loss.constraint.lagrange.parameters()
     lr = config["optim"]["lr"]
-    return torch.optim.Adam([{"params": params, "lr": lr[name], "name": name} for name, params in groups if params])
+    return torch.optim.Adam(
+        [
+            {"params": params, "lr": lr[name], "name": name}
+            for name, params in ((name, _parameters(group)) for name, group in groups.items())
+            if params
+        ]
+    )
+
+
+def _parameters(group) -> list:
+    return list(group.values(True, True)) if hasattr(group, "values") else list(group)
 
 
 def make_env_factory(config: Mapping, seed_offset: int = 0) -> Callable[[], EnvBase]:
@@ -90,12 +132,12 @@ def make_env_factory(config: Mapping, seed_offset: int = 0) -> Callable[[], EnvB
 
 
 def make_collector(config: Mapping, policy, *, total_frames: int, init_random_frames: int = 0):
-    """The configured TorchRL collector over ``policy``.
+    """The configured TorchRL collector over ``policy`` (``collector.kind``, one of :data:`COLLECTORS`).
 
-    ``collector.kind``: ``single`` (:class:`~torchrl.collectors.Collector`, in this process), ``multi_sync`` /
-    ``multi_async`` (:class:`~torchrl.collectors.MultiSyncCollector` / ``MultiAsyncCollector``, one process per
-    worker), ``distributed`` (:class:`~torchrl.collectors.distributed.DistributedCollector`, torch.distributed
-    with ``collector.backend`` gloo or nccl; launched here with ``collector.launcher``, ``mp`` on one machine or
+    ``single`` (:class:`~torchrl.collectors.Collector`, in this process), ``multi_sync`` / ``multi_async``
+    (:class:`~torchrl.collectors.MultiSyncCollector` / ``MultiAsyncCollector``, one process per worker),
+    ``distributed`` (:class:`~torchrl.collectors.distributed.DistributedCollector`, torch.distributed with
+    ``collector.backend`` gloo or nccl; launched here with ``collector.launcher``, ``mp`` on one machine or
     ``submitit`` on a SLURM cluster) or ``ray`` (:class:`~torchrl.collectors.distributed.RayCollector`; a local
     ``ray.init`` unless ``collector.ray_address`` names a cluster).
 
@@ -105,18 +147,17 @@ def make_collector(config: Mapping, policy, *, total_frames: int, init_random_fr
     update). Worker processes ignore SIGINT: a terminal's Ctrl-C stops the learner at a safe point, which then shuts
     them down.
     """
-    collector_config = config["collector"]
-    kind = collector_config["kind"]
+    kind = config["collector"]["kind"]
     common = dict(
-        frames_per_batch=collector_config["frames_per_batch"],
+        frames_per_batch=config["collector"]["frames_per_batch"],
         total_frames=total_frames,
         init_random_frames=init_random_frames,
     )
     if kind == "single":
-        collector = Collector(make_env_factory(config), policy, **common, device=config["device"])
+        collector = COLLECTORS[kind](config, policy, common)
     else:
         with _workers_ignore_sigint():
-            collector = _worker_collector(config, policy, common)
+            collector = COLLECTORS[kind](config, policy, common)
     if kind in ("single", "multi_sync", "multi_async"):
         collector.set_seed(config["seed"])
     return collector
@@ -138,33 +179,45 @@ def _workers_ignore_sigint():
         signal.signal(signal.SIGINT, previous)
 
 
-def _worker_collector(config: Mapping, policy, common: dict):
-    collector_config = config["collector"]
-    kind, workers = collector_config["kind"], collector_config["num_workers"]
-    if kind in ("multi_sync", "multi_async"):
-        factories = [make_env_factory(config, seed_offset=i) for i in range(workers)]
-        cls = MultiSyncCollector if kind == "multi_sync" else MultiAsyncCollector
+def _worker_factories(config: Mapping) -> list[Callable[[], EnvBase]]:
+    return [make_env_factory(config, seed_offset=i) for i in range(config["collector"]["num_workers"])]
+
+
+def _single_collector(config: Mapping, policy, common: dict):
+    return Collector(make_env_factory(config), policy, **common, device=config["device"])
+
+
+def _multi_process_collector(cls):
+    def build(config: Mapping, policy, common: dict):
         # Workers keep their own copy of the weights, replaced whole on update_policy_weights_(): with the default
         # (shared in place) a worker can act with half of an optimizer step applied.
         schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
-        return cls(factories, policy, **common, device=config["device"], weight_sync_schemes=schemes)
-    if kind == "distributed":
-        from torchrl.collectors.distributed import DistributedCollector
+        return cls(_worker_factories(config), policy, **common, device=config["device"], weight_sync_schemes=schemes)
 
-        return DistributedCollector(
-            [make_env_factory(config, seed_offset=i) for i in range(workers)],
-            policy,
-            **common,
-            sync=True,
-            backend=collector_config["backend"],
-            launcher=collector_config["launcher"],
-            tcp_port=collector_config["tcp_port"],
-        )
+    return build
+
+
+def _distributed_collector(config: Mapping, policy, common: dict):
+    from torchrl.collectors.distributed import DistributedCollector
+
+    collector_config = config["collector"]
+    return DistributedCollector(
+        _worker_factories(config),
+        policy,
+        **common,
+        sync=True,
+        backend=collector_config["backend"],
+        launcher=collector_config["launcher"],
+        tcp_port=collector_config["tcp_port"],
+    )
+
+
+def _ray_collector(config: Mapping, policy, common: dict):
     from torchrl.collectors.distributed import RayCollector
 
-    address = collector_config["ray_address"]
+    address, workers = config["collector"]["ray_address"], config["collector"]["num_workers"]
     return RayCollector(
-        [make_env_factory(config, seed_offset=i) for i in range(workers)],
+        _worker_factories(config),
         policy,
         **common,
         sync=True,
@@ -174,40 +227,69 @@ def _worker_collector(config: Mapping, policy, common: dict):
     )
 
 
+COLLECTORS: dict[str, Callable] = {
+    "single": _single_collector,
+    "multi_sync": _multi_process_collector(MultiSyncCollector),
+    "multi_async": _multi_process_collector(MultiAsyncCollector),
+    "distributed": _distributed_collector,
+    "ray": _ray_collector,
+}
+"""``collector.kind``: how each kind is built from ``(config, policy, collector arguments)``."""
+
+
+STORAGES: dict[str, Callable] = {
+    "memory": lambda config, size, run_dir: LazyTensorStorage(size, device=config["buffer_device"]),
+    "memmap": lambda config, size, run_dir: LazyMemmapStorage(
+        size, scratch_dir=Path(run_dir) / "replay_buffer_storage"
+    ),
+}
+"""``replay_buffer.storage``: :class:`~torchrl.data.LazyTensorStorage` (in memory) or
+:class:`~torchrl.data.LazyMemmapStorage` (memory-mapped files under the run directory)."""
+
+
 def make_replay_buffer(config: Mapping, run_dir: str | os.PathLike) -> TensorDictReplayBuffer:
-    """A :class:`~torchrl.data.TensorDictReplayBuffer` on :class:`~torchrl.data.LazyTensorStorage` (in memory) or,
-    with ``replay_buffer.storage=memmap``, :class:`~torchrl.data.LazyMemmapStorage` under the run directory."""
+    """A :class:`~torchrl.data.TensorDictReplayBuffer` on the ``replay_buffer.storage`` of :data:`STORAGES`."""
     buffer_config = config["replay_buffer"]
-    size = buffer_config["size"]
-    if buffer_config["storage"] == "memmap":
-        storage = LazyMemmapStorage(size, scratch_dir=Path(run_dir) / "replay_buffer_storage")
-    else:
-        storage = LazyTensorStorage(size, device=config["buffer_device"])
+    storage = STORAGES[buffer_config["storage"]](config, buffer_config["size"], run_dir)
     return TensorDictReplayBuffer(storage=storage, batch_size=config["optim"]["batch_size"])
 
 
-def make_logger(config: Mapping, run_dir: str | os.PathLike):
-    """A TorchRL logger writing under ``run_dir/logs``: CSV (default, no account needed), TensorBoard, or wandb
-    (``logger.wandb_mode`` offline by default: there may be no network; ``online`` to sync)."""
-    from torchrl.record.loggers import CSVLogger, TensorboardLogger
+def _csv_logger(config: Mapping, run_dir: Path):
+    from torchrl.record.loggers import CSVLogger
 
-    backend, log_dir = config["logger"]["backend"], str(Path(run_dir) / "logs")
-    if backend == "csv":
-        return CSVLogger(exp_name="train", log_dir=log_dir)
-    if backend == "tensorboard":
-        return TensorboardLogger(exp_name="train", log_dir=log_dir)
+    return CSVLogger(exp_name="train", log_dir=str(run_dir / "logs"))
+
+
+def _tensorboard_logger(config: Mapping, run_dir: Path):
+    from torchrl.record.loggers import TensorboardLogger
+
+    return TensorboardLogger(exp_name="train", log_dir=str(run_dir / "logs"))
+
+
+def _wandb_logger(config: Mapping, run_dir: Path):
     from torchrl.record.loggers import WandbLogger
 
-    os.makedirs(log_dir, exist_ok=True)
+    os.makedirs(run_dir / "logs", exist_ok=True)
     return WandbLogger(
-        exp_name=Path(run_dir).name,
+        exp_name=run_dir.name,
         offline=config["logger"]["wandb_mode"] != "online",
-        save_dir=log_dir,
+        save_dir=str(run_dir / "logs"),
         project=config["logger"]["project"],
     )
 
 
+LOGGERS: dict[str, Callable] = {"csv": _csv_logger, "tensorboard": _tensorboard_logger, "wandb": _wandb_logger}
+"""``logger.backend``: CSV (default, no account needed), TensorBoard, or wandb (``logger.wandb_mode`` offline by
+default: there may be no network; ``online`` to sync)."""
+
+
+def make_logger(config: Mapping, run_dir: str | os.PathLike):
+    """The ``logger.backend`` of :data:`LOGGERS`, a TorchRL logger writing under ``run_dir/logs``."""
+    return LOGGERS[config["logger"]["backend"]](config, Path(run_dir))
+
+
 def select_device(name: str) -> torch.device:
+    """The torch device ``name``, or a ``ValueError`` where it is CUDA and none is here."""
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={name!r} but CUDA is not available here; use device=cpu.")
     return torch.device(name)

@@ -2,7 +2,7 @@
 training-cost boxplots over four phases (Fig. 4 bottom), and the cost distribution a GMM critic predicts at chosen
 state-action pairs, each component drawn with SCVaR and d marked (Fig. 10 / 11).
 
-    python -m torchrl_scvar.plot runs/gmm_ssac-RiskToy-s0-* runs/sac_lag-RiskToy-s0-* --out plots
+    python -m torchrl_scvar.training.plot runs/gmm_ssac-RiskToy-s0-* runs/sac_lag-RiskToy-s0-* --out plots
 """
 
 from __future__ import annotations
@@ -120,14 +120,15 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
     from torchrl_scvar.objectives import ALGORITHMS
     from torchrl_scvar.risk import scvar
     from torchrl_scvar.training.checkpoint import Checkpointer
-    from torchrl_scvar.training.sac import make_sac_agent
+    from torchrl_scvar.training.config import resolve_settings
+    from torchrl_scvar.training.factories import make_sac_loss
 
     run_dir = Path(run_dir)
     config = OmegaConf.load(run_dir / "config.yaml")
     if ALGORITHMS[config.algorithm].cost_critic != "gmm" or Checkpointer(run_dir).latest() is None:
         return None
     env = make_env(config.env, seed=config.seed, num_envs=config.collector.num_envs)
-    loss, actor = make_sac_agent(config, env)
+    loss, actor = make_sac_loss(resolve_settings(config), env)
     loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
     constraint = loss.constraint
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -135,7 +136,7 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
         episode = episode[0] if episode.ndim > 1 else episode  # the first copy of a batched env
         episode = episode[: int(episode["next", "done"][:, 0].float().argmax()) + 1]
         chosen = episode[torch.linspace(0, len(episode) - 1, pairs).long()]
-        loc, scale, weight = constraint.cost_distribution(chosen)
+        loc, scale, weight = loss.cost_distribution(chosen)
         level = getattr(constraint.risk, "alpha", None) or 1.0
         risk = scvar(loc, scale, weight, level)
     plt = _pyplot()
