@@ -1,10 +1,11 @@
 """The first result a user sees: GMM-SSAC, SAC-Lag and WC-SAC on the risk toy CMDP, three seeds each (minutes on a
 CPU), and three variants of ours, not the paper's: GMM-SSAC with the weight floor of docs/paper_errata.md §4,
 GMM-SSAC with the "moments" regression of docs/paper_errata.md §6, WC-SAC without its damping term. Reports which
-route each run's final policy takes and how often its episodes end in the catastrophe, writes docs/toy_demo.md
-(table) and docs/images/toy_demo_*.png (curves), from runs under runs/toy_demo/.
+route each run's final policy takes and how often its episodes end in the catastrophe, writes toy_demo.md
+(table) and images/toy_demo_*.png (curves) under runs/toy_demo/, from the runs there, and with ``--docs`` into docs/
+too (the committed results).
 
-    python -m benchmarks.toy_demo [--seeds 3] [--frames 16384] [--reuse]
+    python -m benchmarks.toy_demo [--seeds 3] [--frames 16384] [--reuse] [--docs]
 
 The expectation, from the toy's closed forms (torchrl_scvar/envs/risk_toy.py): the shortcut satisfies the
 expectation constraint (SAC-Lag) and the Gaussian-CVaR constraint at alpha = 0.1 (WC-SAC), and violates SCVaR
@@ -32,6 +33,7 @@ from torchrl_scvar.training.plot import main as plot_main
 from torchrl_scvar.training.plot import read_scalar
 
 ROOT = Path(__file__).resolve().parents[1]
+RECIPE_CONFIG = ROOT / "recipes" / "config"
 # (label, preset, extra overrides)
 VARIANTS = (
     ("gmm_ssac", "gmm_ssac", ()),
@@ -66,7 +68,7 @@ def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=())
     ]
     if algorithm != "sac_lag":
         overrides.append("loss.alpha=0.1")  # p = alpha = 0.1: where the Gaussian fit underestimates the tail
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base=None):
+    with initialize_config_dir(config_dir=str(RECIPE_CONFIG), version_base=None):
         config = compose(config_name="sac_scvar", overrides=overrides)
     with open_dict(config):
         config.pop("hydra", None)
@@ -84,13 +86,17 @@ def route_of(run_dir: Path) -> str:
     return "shortcut" if action > 0 else "safe"
 
 
-def main() -> None:
+def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--frames", type=int, default=16384)
     parser.add_argument("--reuse", action="store_true", help="keep runs that already reached their frame budget")
-    args = parser.parse_args()
-    base = ROOT / "runs" / "toy_demo"
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "toy_demo", help="where the runs and results go")
+    parser.add_argument(
+        "--docs", action="store_true", help="write the table and figures into docs/ (the committed results) too"
+    )
+    args = parser.parse_args(argv)
+    base = args.out
     rows, runs = [], []
     for label, algorithm, extra in VARIANTS:
         for seed in range(args.seeds):
@@ -118,21 +124,24 @@ def main() -> None:
             )
             runs.append(run_dir)
             print(rows[-1], flush=True)
-    images = ROOT / "docs" / "images"
-    images.mkdir(parents=True, exist_ok=True)
+    # Results go to the run directory; into docs/ (tracked files) only when asked.
+    outputs = [base, ROOT / "docs"] if args.docs else [base]
     for path in plot_main([*map(str, runs[: 3 * args.seeds]), "--out", str(base / "plots")]):
         if path.name in ("curves.png", "training_cost_phases.png"):
-            shutil.copy(path, images / f"toy_demo_{path.name}")
+            for output in outputs:
+                (output / "images").mkdir(parents=True, exist_ok=True)
+                shutil.copy(path, output / "images" / f"toy_demo_{path.name}")
     lines = [
         "| algorithm | seed | route at the junction | catastrophic test episodes | catastrophic training episodes "
         "(last quarter) | test reward | test cost |",
         "|---|---|---|---|---|---|---|",
         *(f"| {a} | {s} | {r} | {v:.0%} | {t:.0%} | {w:.3f} | {c:.3f} |" for a, s, r, v, t, w, c in rows),
     ]
-    (ROOT / "docs" / "toy_demo.md").write_text(
-        f"# The risk toy CMDP: which route each algorithm learns\n\n`python -m benchmarks.toy_demo --seeds "
-        f"{args.seeds} --frames {args.frames}`\n\n" + "\n".join(lines) + "\n"
-    )
+    for output in outputs:
+        (output / "toy_demo.md").write_text(
+            f"# The risk toy CMDP: which route each algorithm learns\n\n`python -m benchmarks.toy_demo --seeds "
+            f"{args.seeds} --frames {args.frames} --docs`\n\n" + "\n".join(lines) + "\n"
+        )
     print("\n".join(lines))
 
 

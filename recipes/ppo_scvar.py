@@ -34,6 +34,8 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
     # PPO's reward value has no target; the cost critic's (its bootstrap) is soft-updated per minibatch step.
     target_updater = SoftUpdate(loss, tau=config.optim.target_update_tau) if loss.constraint is not None else None
     run.checkpointed(loss=loss, optimizer=optimizer)
+    if run.finished:  # a resumed run that had reached its frame budget
+        return run.summary
 
     def update(batch):
         out = loss(batch)

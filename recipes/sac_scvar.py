@@ -31,6 +31,8 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
     target_updater = SoftUpdate(loss, tau=config.optim.target_update_tau)
     replay_buffer = make_replay_buffer(config, run.directory)
     run.checkpointed(loss=loss, optimizer=optimizer, replay_buffer=replay_buffer)
+    if run.finished:  # a resumed run that had reached its frame budget
+        return run.summary
 
     def update(batch):
         out = loss(batch)

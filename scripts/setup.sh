@@ -5,5 +5,5 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install --quiet --upgrade pip
-.venv/bin/python -m pip install --quiet -c constraints.txt -e ".[recipes,dev,ray]"
+.venv/bin/python -m pip install --quiet -c constraints.txt -e ".[recipes,dev,ray,wandb]"
 PYTHON=.venv/bin/python bash scripts/install_safety_gymnasium.sh

@@ -1,17 +1,23 @@
 import pytest
 from PIL import Image
 
-from recipes.sac_scvar import train as run
+from recipes.ppo_scvar import train as train_ppo
+from recipes.sac_scvar import train
 from tests.training.helpers import toy_config
 from torchrl_scvar.training.plot import main as plot_main
 
 
-def test_plots_are_written_as_images(tmp_path):
+def test_plots_are_written_as_images_one_panel_row_per_env(tmp_path):
     runs = []
     for algorithm, seed in (("gmm_ssac", 0), ("gmm_ssac", 1), ("sac_lag", 0)):
         run_dir = tmp_path / f"{algorithm}-{seed}"
-        run(toy_config(run_dir, f"algorithm={algorithm}", f"seed={seed}"))
+        train(toy_config(run_dir, f"algorithm={algorithm}", f"seed={seed}"))
         runs.append(run_dir)
+    # A PPO run, and a run on another env with a single evaluation.
+    train_ppo(toy_config(tmp_path / "gmm_sppo-0", "algorithm=gmm_sppo", recipe="ppo_scvar"))
+    hopper = ["env=HopperVelocity", "collector.num_envs=4", "eval.episodes=1", "eval.interval_frames=256"]
+    train(toy_config(tmp_path / "hopper-0", "algorithm=sac_lag", *hopper))
+    runs += [tmp_path / "gmm_sppo-0", tmp_path / "hopper-0"]
     paths = plot_main([*map(str, runs), "--out", str(tmp_path / "plots"), "--pairs", "3"])
     names = sorted(path.name for path in paths)
     assert names == [
@@ -23,6 +29,8 @@ def test_plots_are_written_as_images(tmp_path):
     for path in paths:
         with Image.open(path) as image:
             assert image.format == "PNG" and image.width > 300 and image.height > 200
+    with Image.open(tmp_path / "plots" / "curves.png") as one_row_per_env:
+        assert one_row_per_env.height > 1.5 * one_row_per_env.width * 3.8 / 11
 
 
 def test_plot_refuses_a_directory_that_is_not_a_run(tmp_path):

@@ -207,7 +207,8 @@ def test_memmap_replay_buffer_and_tensorboard_logger(tmp_path):
 
 
 def test_wandb_logs_offline_by_default(tmp_path):
-    pytest.importorskip("wandb")
     run_dir = tmp_path / "run"
     run(toy_config(run_dir, "algorithm=sac", "logger.backend=wandb"))
-    assert list((run_dir / "logs").rglob("offline-run-*"))
+    (record,) = (run_dir / "logs").rglob("offline-run-*/run-*.wandb")
+    # The run file (wandb's protobuf records) holds every logged scalar by name.
+    assert all(name in record.read_bytes() for name in (b"eval/episode_cost", b"train/fps", b"loss/loss_actor"))

@@ -58,6 +58,7 @@ COMMON_NUMBERS = {
     "eval.interval_frames": Number(1, integer=True),
     "eval.episodes": Number(1, integer=True),
     "checkpoint.interval_frames": Number(1, integer=True),
+    "checkpoint.keep": Number(1, integer=True),
     "loss.alpha": Number(0, 1, open_low=True, allow_none=True),
     "loss.num_components": Number(1, integer=True),
     "loss.blend": Number(0, 1),
@@ -68,6 +69,8 @@ COMMON_NUMBERS = {
 COMMON_CHOICES = {
     "env": ENVS,
     "collector.kind": COLLECTORS,
+    "collector.backend": ("gloo", "nccl"),
+    "collector.launcher": ("mp", "submitit"),
     "logger.backend": LOGGERS,
     "loss.regression": REGRESSIONS,
 }
@@ -128,6 +131,9 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
         value = _get(config, key)
         if value not in accepted:
             problems.append(f"{key}={value!r} is not one of {sorted(accepted)}")
+    for key in ("device", "env_device"):
+        problem = _device_problem(key, _get(config, key))
+        problems += [problem] if problem else []
     for key in _get(config, "optim.lr"):
         problem = Number(0, open_low=True).problem(f"optim.lr.{key}", _get(config, f"optim.lr.{key}"))
         problems += [problem] if problem else []
@@ -155,6 +161,16 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
             )
     if problems:
         raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(problems))
+
+
+def _device_problem(key: str, value) -> str | None:
+    import torch
+
+    if not isinstance(value, str) or value.split(":")[0] not in ("cpu", "cuda"):
+        return f"{key}={value!r} is not one of ['cpu', 'cuda', 'cuda:<index>']"
+    if value.startswith("cuda") and not torch.cuda.is_available():
+        return f"{key}={value!r} but CUDA is not available here; use {key}=cpu"
+    return None
 
 
 @dataclass(frozen=True)

@@ -254,19 +254,26 @@ def make_replay_buffer(config: Mapping, run_dir: str | os.PathLike) -> TensorDic
     return TensorDictReplayBuffer(storage=storage, batch_size=config["optim"]["batch_size"])
 
 
-def _csv_logger(config: Mapping, run_dir: Path):
+def _csv_logger(config: Mapping, run_dir: Path, resume_frames: int | None):
     from torchrl.record.loggers import CSVLogger
 
+    # A resumed run's rows past its checkpoint are trimmed by the run (trim_logs) before the logger opens the files.
     return CSVLogger(exp_name="train", log_dir=str(run_dir / "logs"))
 
 
-def _tensorboard_logger(config: Mapping, run_dir: Path):
+def _tensorboard_logger(config: Mapping, run_dir: Path, resume_frames: int | None):
+    from torch.utils.tensorboard import SummaryWriter
     from torchrl.record.loggers import TensorboardLogger
 
-    return TensorboardLogger(exp_name="train", log_dir=str(run_dir / "logs"))
+    class ResumingTensorboardLogger(TensorboardLogger):
+        # purge_step: TensorBoard hides the events a killed run logged past the checkpoint it resumes from.
+        def _create_experiment(self) -> SummaryWriter:
+            return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=resume_frames)
+
+    return ResumingTensorboardLogger(exp_name="train", log_dir=str(run_dir / "logs"))
 
 
-def _wandb_logger(config: Mapping, run_dir: Path):
+def _wandb_logger(config: Mapping, run_dir: Path, resume_frames: int | None):
     from torchrl.record.loggers import WandbLogger
 
     os.makedirs(run_dir / "logs", exist_ok=True)
@@ -283,9 +290,10 @@ LOGGERS: dict[str, Callable] = {"csv": _csv_logger, "tensorboard": _tensorboard_
 default: there may be no network; ``online`` to sync)."""
 
 
-def make_logger(config: Mapping, run_dir: str | os.PathLike):
-    """The ``logger.backend`` of :data:`LOGGERS`, a TorchRL logger writing under ``run_dir/logs``."""
-    return LOGGERS[config["logger"]["backend"]](config, Path(run_dir))
+def make_logger(config: Mapping, run_dir: str | os.PathLike, resume_frames: int | None = None):
+    """The ``logger.backend`` of :data:`LOGGERS`, a TorchRL logger writing under ``run_dir/logs``; a resumed run
+    passes the frame count it resumes from, past which earlier logs are dropped (CSV, TensorBoard)."""
+    return LOGGERS[config["logger"]["backend"]](config, Path(run_dir), resume_frames)
 
 
 def select_device(name: str) -> torch.device:

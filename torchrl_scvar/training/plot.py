@@ -36,12 +36,14 @@ def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, 0], rows[:, 1]
 
 
-def _runs_by_algorithm(run_dirs):
-    groups = defaultdict(list)
+def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
+    """``{env: {algorithm: [(run_dir, config), ...]}}``: seeds of one algorithm on one env are pooled, never
+    algorithms across envs."""
+    groups = defaultdict(lambda: defaultdict(list))
     for run_dir in map(Path, run_dirs):
         config = OmegaConf.load(run_dir / "config.yaml")
-        groups[config.algorithm].append((run_dir, config))
-    return groups
+        groups[config.env][config.algorithm].append((run_dir, config))
+    return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 
 
 def _cost_limit(config) -> float:
@@ -51,28 +53,34 @@ def _cost_limit(config) -> float:
 
 
 def plot_curves(run_dirs, out: Path) -> Path:
-    """Mean (and min-max band over seeds) of evaluation reward and cost per algorithm, the cost limit dashed."""
+    """Per env (a row of panels), the mean and min-max band over seeds of the evaluation reward and cost of each
+    algorithm, the env's cost limit dashed."""
     plt = _pyplot()
-    figure, axes = plt.subplots(1, 2, figsize=(11, 4))
-    limit = None
-    for algorithm, runs in sorted(_runs_by_algorithm(run_dirs).items()):
-        for axis, name in zip(axes, ("eval/episode_reward", "eval/episode_cost"), strict=True):
-            series = [read_scalar(run_dir, name) for run_dir, _ in runs]
-            series = [s for s in series if len(s[0])]
-            if not series:
-                continue
-            length = min(len(frames) for frames, _ in series)
-            frames = series[0][0][:length]
-            values = np.stack([v[:length] for _, v in series])
-            line = axis.plot(frames, values.mean(0), label=f"{algorithm} ({len(series)} seeds)")[0]
-            axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
-        limit = _cost_limit(runs[0][1])
-    axes[0].set(title="test episode reward", xlabel="frames")
-    axes[1].set(title="test episode cost", xlabel="frames")
-    if limit is not None:
-        axes[1].axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
-    for axis in axes:
-        axis.legend(fontsize=8)
+    groups = _runs_by_env(run_dirs)
+    figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
+    for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
+        for algorithm, runs in algorithms.items():
+            for axis, name in zip(row, ("eval/episode_reward", "eval/episode_cost"), strict=True):
+                series = [s for s in (read_scalar(run_dir, name) for run_dir, _ in runs) if len(s[0])]
+                if not series:
+                    continue
+                length = min(len(frames) for frames, _ in series)
+                frames = series[0][0][:length]
+                values = np.stack([v[:length] for _, v in series])
+                line = axis.plot(
+                    frames,
+                    values.mean(0),
+                    marker="o",
+                    markersize=3,
+                    label=f"{algorithm} ({len(series)} seed{'s' if len(series) > 1 else ''})",
+                )[0]
+                axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
+        limit = _cost_limit(next(iter(algorithms.values()))[0][1])
+        row[1].axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
+        row[0].set(title=f"{env}: test episode reward", xlabel="frames", ylabel="episode reward")
+        row[1].set(title=f"{env}: test episode cost", xlabel="frames", ylabel="episode cost")
+        for axis in row:
+            axis.legend(fontsize=8)
     path = out / "curves.png"
     figure.tight_layout()
     figure.savefig(path, dpi=110)
@@ -81,28 +89,33 @@ def plot_curves(run_dirs, out: Path) -> Path:
 
 
 def plot_training_cost_phases(run_dirs, out: Path) -> Path:
-    """Boxplots of the training episodes' cost in four equal phases of the run, per algorithm."""
+    """Per env (one panel each), boxplots of the training episodes' cost in four equal phases of the run, per
+    algorithm, the env's cost limit dashed."""
     plt = _pyplot()
-    groups = _runs_by_algorithm(run_dirs)
-    figure, axis = plt.subplots(figsize=(max(6, 2.2 * len(groups)), 4))
-    positions, data, labels = [], [], []
-    for group, (algorithm, runs) in enumerate(sorted(groups.items())):
-        pooled = [read_scalar(run_dir, "train/episode_cost") for run_dir, _ in runs]
-        frames = np.concatenate([f for f, _ in pooled]) if pooled else np.empty(0)
-        costs = np.concatenate([v for _, v in pooled]) if pooled else np.empty(0)
-        if not len(frames):
-            continue
-        edges = np.linspace(0, frames.max(), 5)
-        for phase in range(4):
-            inside = (frames > edges[phase]) & (frames <= edges[phase + 1])
-            data.append(costs[inside] if inside.any() else np.zeros(1))
-            positions.append(group * 5 + phase)
-            labels.append(f"{algorithm}\nQ{phase + 1}" if phase == 0 else f"Q{phase + 1}")
-    if data:
-        axis.boxplot(data, positions=positions, widths=0.7)
-        axis.set_xticks(positions, labels, fontsize=7)
-        axis.axhline(_cost_limit(next(iter(groups.values()))[0][1]), linestyle="--", color="black")
-    axis.set(title="training episode cost over four phases", ylabel="episode cost")
+    groups = _runs_by_env(run_dirs)
+    widest = max(len(algorithms) for algorithms in groups.values())
+    figure, axes = plt.subplots(len(groups), 1, figsize=(max(6, 2.2 * widest), 4 * len(groups)), squeeze=False)
+    for axis, (env, algorithms) in zip(axes[:, 0], groups.items(), strict=True):
+        positions, data, labels = [], [], []
+        for group, (algorithm, runs) in enumerate(algorithms.items()):
+            pooled = [read_scalar(run_dir, "train/episode_cost") for run_dir, _ in runs]
+            frames = np.concatenate([f for f, _ in pooled])
+            costs = np.concatenate([v for _, v in pooled])
+            if not len(frames):
+                continue
+            edges = np.linspace(0, frames.max(), 5)
+            for phase in range(4):
+                inside = (frames > edges[phase]) & (frames <= edges[phase + 1])
+                data.append(costs[inside] if inside.any() else np.zeros(1))
+                positions.append(group * 5 + phase)
+                labels.append(f"{algorithm}\nQ{phase + 1}" if phase == 0 else f"Q{phase + 1}")
+        if data:
+            axis.boxplot(data, positions=positions, widths=0.7)
+            axis.set_xticks(positions, labels, fontsize=7)
+        limit = _cost_limit(next(iter(algorithms.values()))[0][1])
+        axis.axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
+        axis.legend(fontsize=8)
+        axis.set(title=f"{env}: training episode cost over four phases", ylabel="episode cost")
     path = out / "training_cost_phases.png"
     figure.tight_layout()
     figure.savefig(path, dpi=110)
@@ -125,7 +138,9 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
 
     run_dir = Path(run_dir)
     config = OmegaConf.load(run_dir / "config.yaml")
-    if ALGORITHMS[config.algorithm].cost_critic != "gmm" or Checkpointer(run_dir).latest() is None:
+    if config.algorithm not in ALGORITHMS or ALGORITHMS[config.algorithm].cost_critic != "gmm":
+        return None  # a PPO run's critic is over states, a SAC baseline's is no mixture
+    if Checkpointer(run_dir).latest() is None:
         return None
     env = make_env(config.env, seed=config.seed, num_envs=config.collector.num_envs)
     loss, actor = make_sac_loss(resolve_settings(config), env)
@@ -134,8 +149,11 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         episode = env.rollout(int(config.horizon or env.horizon), actor)
         episode = episode[0] if episode.ndim > 1 else episode  # the first copy of a batched env
-        episode = episode[: int(episode["next", "done"][:, 0].float().argmax()) + 1]
-        chosen = episode[torch.linspace(0, len(episode) - 1, pairs).long()]
+        done = episode["next", "done"][:, 0]
+        if bool(done.any()):  # up to the copy's first episode end
+            episode = episode[: int(done.float().argmax()) + 1]
+        chosen = episode[torch.linspace(0, len(episode) - 1, pairs).round().long().unique()]
+        pairs = len(chosen)
         loc, scale, weight = loss.cost_distribution(chosen)
         level = getattr(constraint.risk, "alpha", None) or 1.0
         risk = scvar(loc, scale, weight, level)
@@ -154,7 +172,9 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
         axis.plot(grid, total, color="black", linewidth=1.5, label="mixture")
         axis.axvline(float(risk[index]), color="red", label=f"SCVaR = {float(risk[index]):.3g}")
         axis.axvline(constraint.threshold, color="gray", linestyle="--", label=f"d = {constraint.threshold:.3g}")
-        axis.set(title=f"state-action pair {index + 1} of the episode", xlabel="discounted cost return")
+        axis.set(
+            title=f"state-action pair {index + 1} of the episode", xlabel="discounted cost return", ylabel="density"
+        )
         axis.legend(fontsize=6)
     figure.suptitle(f"{config.algorithm} on {config.env}: predicted cost distributions")
     path = out / f"cost_distributions_{run_dir.name}.png"

@@ -11,10 +11,11 @@ from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
+import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 
-from torchrl_scvar.training.checkpoint import Checkpointer, restore_rng_state, rng_state
+from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError, restore_rng_state, rng_state
 from torchrl_scvar.training.common import (
     ProgressBar,
     close_quietly,
@@ -30,30 +31,55 @@ from torchrl_scvar.training.config import RECIPES, ConfigError, Settings, resolv
 from torchrl_scvar.training.factories import make_logger, select_device
 from torchrl_scvar.utils import configure_cpu_allocator
 
-__all__ = ["CONFIG_FILE", "Run", "exit_on_config_error", "prepare_run"]
+__all__ = ["CONFIG_FILE", "RESUME_FIXED", "Run", "check_finite_batch", "exit_on_config_error", "prepare_run"]
 
 CONFIG_FILE = "config.yaml"
 
 
+# What a resumed run keeps from its stored configuration: changing these would not fit its checkpoint.
+RESUME_FIXED = ("algorithm", "env", "network.hidden_size", "network.hidden_layers", "loss.num_components")
+
+
 def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[DictConfig, Path, bool]:
-    """The run's configuration and directory, and whether it resumes.
+    """The run's configuration and directory, and whether it resumes; nothing is written before the configuration
+    is known to be valid (the caller validates a new run's first).
 
     With ``resume=<run dir>`` the configuration stored in that directory is used, with this invocation's
     command-line overrides (but ``resume``) on top; otherwise the directory is ``run_dir`` or
-    ``runs/<algorithm>-<env>-s<seed>-<time>``, and the configuration is stored there.
+    ``runs/<algorithm>-<env>-s<seed>-<time>``, which must not hold a run already, and the configuration is stored
+    there.
     """
     if config.resume:
         run_dir = Path(config.resume)
         stored = run_dir / CONFIG_FILE
         if not stored.is_file():
-            raise FileNotFoundError(f"resume={config.resume!r}: no {CONFIG_FILE} there; is it a run directory?")
-        config = OmegaConf.merge(
-            OmegaConf.load(stored), OmegaConf.from_dotlist([o for o in overrides if not o.startswith("resume=")])
-        )
+            missing = f"no {CONFIG_FILE} there" if run_dir.is_dir() else "no such directory"
+            raise ConfigError(
+                f"invalid configuration:\n  - resume={config.resume!r}: {missing}; resume takes the directory of an "
+                "earlier run (runs/<algorithm>-<env>-s<seed>-<time>)"
+            )
+        stored_config = OmegaConf.load(stored)
+        updates = [o for o in overrides if not o.startswith("resume=")]
+        config = OmegaConf.merge(stored_config, OmegaConf.from_dotlist(updates))
+        changed = [
+            f"{key}={OmegaConf.select(config, key)!r} (the run's: {OmegaConf.select(stored_config, key)!r})"
+            for key in RESUME_FIXED
+            if OmegaConf.select(config, key) != OmegaConf.select(stored_config, key)
+        ]
+        if changed:
+            raise ConfigError(
+                f"invalid configuration:\n  - resume={config.resume!r} continues the run as it was built; these "
+                f"cannot change: {', '.join(changed)}"
+            )
         config.resume = str(run_dir)
         return config, run_dir, True
     name = f"{config.algorithm}-{config.env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(config.run_dir) if config.run_dir else Path("runs") / name
+    if (run_dir / CONFIG_FILE).exists():
+        raise ConfigError(
+            f"invalid configuration:\n  - run_dir={str(run_dir)!r} holds a run already: continue it with "
+            f"resume={run_dir}, or choose another run_dir"
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     OmegaConf.save(config, run_dir / CONFIG_FILE)
     return config, run_dir, False
@@ -61,26 +87,32 @@ def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[Dict
 
 @contextmanager
 def exit_on_config_error():
-    """A recipe's ``main`` runs inside: a bad configuration exits with its message, without a traceback."""
+    """A recipe's ``main`` runs inside: a bad configuration or an unloadable checkpoint exits with its message,
+    without a traceback."""
     try:
         yield
-    except ConfigError as error:
+    except (ConfigError, CheckpointError) as error:
         sys.exit(str(error))
 
 
 class Run:
     """One training run: what a recipe's loop needs besides its loss, collector and replay buffer.
 
-    :meth:`start` checks the configuration (before any work), prepares the run directory (or finds the one to
-    resume), resolves the :class:`~torchrl_scvar.training.config.Settings` and seeds the process. The loop then:
+    :meth:`start` checks the configuration (before any work or any file is written), prepares the run directory
+    (or finds the one to resume), resolves the :class:`~torchrl_scvar.training.config.Settings` and seeds the
+    process. The loop then:
 
     - :meth:`checkpointed` names what a checkpoint holds (the loss, the optimizer, a replay buffer) and, when
-      resuming, restores it, the counters and the random states from the latest checkpoint;
+      resuming, restores it, the counters and the random states from the latest checkpoint, and trims the logs
+      written after it (every frame is counted once, however often the run was killed); :attr:`finished` says
+      whether the run had already reached its frame budget;
     - :meth:`batches` iterates the collector, counting frames, within safe stops: a SIGINT or SIGTERM lets the
       current update finish (:attr:`stop_requested` tells the update loop to stop early) and ends the iteration
-      after the batch is logged; a batch being collected when the signal came is dropped, not counted;
-    - :meth:`log_batch`, :meth:`evaluate_if_due`, :meth:`checkpoint_if_due` after each batch;
-    - :meth:`finish`: a last checkpoint, a last evaluation, the summary.
+      after the batch is logged; a batch being collected when the signal came is dropped, not counted. A batch
+      with a non-finite reward or cost is refused there, before it reaches a loss;
+    - :meth:`log_batch`, :meth:`evaluate_if_due`, :meth:`checkpoint_if_due` after each batch (the schedules are
+      multiples of ``eval.interval_frames`` and ``checkpoint.interval_frames``, so a resumed run may change them);
+    - :meth:`finish`: a last checkpoint and a last evaluation (unless already done at this frame), the summary.
     """
 
     def __init__(self, settings: Settings, directory: Path, resumed: bool) -> None:
@@ -88,15 +120,17 @@ class Run:
         self.settings, self.config, self.directory, self.resumed = settings, config, directory, resumed
         self.device = select_device(config.device)
         self.frames, self.updates = 0, 0
-        self.next_eval, self.next_checkpoint = config.eval.interval_frames, config.checkpoint.interval_frames
         self.checkpointer = Checkpointer(directory, keep=config.checkpoint.keep)
+        self.evaluation: dict[str, float] = {}
+        self.interrupted = False
         self._state: dict = {}
         self._replay_buffer = None
         self._logger = None
         self._progress: ProgressBar | None = None
         self._clock: tuple[float, int] = (time.perf_counter(), 0)
-        self.evaluation: dict[str, float] = {}
-        self.interrupted = False
+        self._batch_start = 0
+        self._saved_at: int | None = None
+        self._evaluated_at: int | None = None
 
     @classmethod
     def start(cls, config: DictConfig, overrides: Sequence[str], recipe: str) -> Run:
@@ -109,17 +143,33 @@ class Run:
         validate_config(config, accepted)
         configure_cpu_allocator()
         seed_everything(config.seed)
+        print(f"{'resuming' if resumed else 'run directory'}: {directory}", flush=True)
         return cls(resolve_settings(config), directory, resumed)
 
     @property
     def logger(self):
         if self._logger is None:
-            self._logger = make_logger(self.config, self.directory)
+            self._logger = make_logger(self.config, self.directory, self.frames if self.resumed else None)
         return self._logger
 
     @property
     def frames_left(self) -> int:
         return self.config.collector.total_frames - self.frames
+
+    @property
+    def finished(self) -> bool:
+        """Whether the run has collected its frame budget (a resumed run that had finished: nothing to do)."""
+        return self.frames_left <= 0
+
+    @property
+    def summary(self) -> dict[str, float]:
+        """The last evaluation and the counters."""
+        return {
+            **self.evaluation,
+            "frames": float(self.frames),
+            "updates": float(self.updates),
+            "interrupted": float(self.interrupted),
+        }
 
     # --- checkpoints ---------------------------------------------------------------------------------------------
 
@@ -127,35 +177,48 @@ class Run:
         """What every checkpoint holds: ``modules`` (objects with ``state_dict``, e.g. ``loss=..., optimizer=...``)
         and ``replay_buffer``; restored from the latest checkpoint when the run resumes."""
         self._state, self._replay_buffer = modules, replay_buffer
-        if not self.resumed or self.checkpointer.latest() is None:
+        if not self.resumed:
+            return
+        if self.checkpointer.latest() is None:
+            # Killed before its first checkpoint: it starts again from frame 0, without the rows it had logged.
+            trim_logs(self.directory, 0)
             return
         state = self.checkpointer.load(replay_buffer)
-        for name, module in modules.items():
-            module.load_state_dict(state["agent"][name])
+        try:
+            for name, module in modules.items():
+                module.load_state_dict(state["agent"][name])
+        except (KeyError, RuntimeError, ValueError) as error:
+            raise CheckpointError(
+                f"the checkpoint of {self.directory} does not fit the {self.config.algorithm} networks built from "
+                f"its configuration: {str(error).splitlines()[0]}"
+            ) from None
         restore_rng_state(state["rng"])
         counters = state["counters"]
         self.frames, self.updates = counters["frames"], counters["updates"]
-        self.next_eval, self.next_checkpoint = counters["next_eval"], counters["next_checkpoint"]
+        self.evaluation = state.get("evaluation", {})
+        self._saved_at = self._evaluated_at = self.frames
         trim_logs(self.directory, self.frames)
+        if self.finished:
+            print(f"{self.directory} has finished its {self.frames} frames: nothing to do.", flush=True)
 
     def save(self) -> None:
         state = {
             "agent": {name: module.state_dict() for name, module in self._state.items()},
             "rng": rng_state(),
-            "counters": {
-                "frames": self.frames,
-                "updates": self.updates,
-                "next_eval": self.next_eval,
-                "next_checkpoint": self.next_checkpoint,
-            },
+            "counters": {"frames": self.frames, "updates": self.updates},
+            "evaluation": dict(self.evaluation),
             "config": OmegaConf.to_container(self.config),
         }
         self.checkpointer.save(state, self.frames, self._replay_buffer)
+        self._saved_at = self.frames
+
+    def _due(self, interval: int) -> bool:
+        """Whether the last batch crossed a multiple of ``interval`` frames."""
+        return self.frames // interval > self._batch_start // interval
 
     def checkpoint_if_due(self) -> None:
-        if self.frames >= self.next_checkpoint:
+        if self._due(self.config.checkpoint.interval_frames):
             self.save()
-            self.next_checkpoint += self.config.checkpoint.interval_frames
 
     # --- the loop ------------------------------------------------------------------------------------------------
 
@@ -165,8 +228,8 @@ class Run:
         return stop_requested()
 
     def batches(self, collector) -> Iterator[TensorDictBase]:
-        """The collector's batches, each counted in :attr:`frames` before it is handed over; the collector and the
-        progress bar are closed when the iteration ends."""
+        """The collector's batches, each checked and counted in :attr:`frames` before it is handed over; the
+        collector and the progress bar are closed when the iteration ends."""
         self._progress = ProgressBar(self.config.collector.total_frames, self.frames, self.config.progress_bar)
         self._clock = (time.perf_counter(), self.frames)
         try:
@@ -174,6 +237,8 @@ class Run:
                 for data in collector:
                     if self.stop_requested:  # during collection: the batch is dropped, not counted
                         break
+                    check_finite_batch(data, self.frames)
+                    self._batch_start = self.frames
                     self.frames += data.numel()
                     yield data
                     if self.stop_requested:
@@ -210,21 +275,40 @@ class Run:
         seed = self.config.seed + 10_000 + self.frames
         self.evaluation = evaluate(self.settings, policy, self.config.eval.episodes, seed)
         self.log("eval", self.evaluation)
+        self._evaluated_at = self.frames
         return self.evaluation
 
     def evaluate_if_due(self, policy) -> None:
-        if self.frames >= self.next_eval:
+        if self._due(self.config.eval.interval_frames):
             self.evaluate(policy)
-            self.next_eval += self.config.eval.interval_frames
 
     def finish(self, policy) -> dict[str, float]:
-        """A final checkpoint and, unless the last batch was just evaluated, a final evaluation; the summary."""
-        self.save()
-        if not self.evaluation or self.interrupted:
+        """The final policy evaluated and checkpointed (unless already done at this frame); the summary."""
+        if self._evaluated_at != self.frames:
             self.evaluate(policy)
-        return {
-            **self.evaluation,
-            "frames": float(self.frames),
-            "updates": float(self.updates),
-            "interrupted": float(self.interrupted),
-        }
+        if self._saved_at != self.frames:
+            self.save()
+        close_logger(self._logger)
+        print(f"{'stopped' if self.interrupted else 'finished'} at {self.frames} frames: {self.directory}", flush=True)
+        return self.summary
+
+
+def close_logger(logger) -> None:
+    """Flush and close a TorchRL logger's backend (wandb writes its run file on ``finish``)."""
+    experiment = getattr(logger, "experiment", None)
+    for method in ("finish", "close"):
+        if hasattr(experiment, method):
+            getattr(experiment, method)()
+            return
+
+
+def check_finite_batch(data: TensorDictBase, frames: int, keys=(("next", "reward"), ("next", "cost"))) -> None:
+    """Raise a ``ValueError`` naming the entry if a collected batch has a NaN or infinite reward or cost (the
+    environment's fault, which a loss would otherwise turn into NaN parameters silently). Two reductions a batch."""
+    for key in keys:
+        value = data.get(key, None)
+        if value is not None and not bool(torch.isfinite(value).all()):
+            raise ValueError(
+                f"the batch collected after frame {frames} has non-finite values in {key}: the environment returned "
+                "NaN or inf; check its reward and cost."
+            )

@@ -1,0 +1,191 @@
+"""Runs that lose nothing and count nothing twice: resume, stops, schedules, unreadable checkpoints, bad input."""
+
+import os
+import pickle
+import shutil
+import signal
+
+import pytest
+import torch
+
+from recipes.sac_scvar import train
+from tests.training.helpers import toy_config
+from torchrl_scvar.objectives import SafeSACLoss
+from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError
+from torchrl_scvar.training.config import ConfigError
+from torchrl_scvar.training.plot import read_scalar
+from torchrl_scvar.training.run import check_finite_batch
+
+BATCHES = [64.0, 128.0, 192.0, 256.0]
+
+
+def resume(run_dir, *overrides):
+    return train(toy_config(run_dir, f"resume={run_dir}", *overrides), [f"resume={run_dir}", *overrides])
+
+
+def test_resuming_a_run_killed_before_its_first_checkpoint_logs_every_batch_once(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag"))
+    shutil.rmtree(run_dir / "checkpoints")  # as if killed before its first checkpoint, its rows logged
+    summary = resume(run_dir)
+    assert summary["frames"] == 256
+    assert read_scalar(run_dir, "train/fps")[0].tolist() == BATCHES
+    assert read_scalar(run_dir, "eval/episode_cost")[0].tolist() == [128.0, 256.0]
+
+
+def test_a_latest_pointer_to_a_missing_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag"))
+    checkpoints = run_dir / "checkpoints"
+    assert sorted(p.name for p in checkpoints.iterdir() if p.is_dir()) == [f"{128:012d}", f"{256:012d}"]
+    shutil.rmtree(checkpoints / f"{256:012d}")
+    with pytest.warns(UserWarning, match="names a missing checkpoint"):
+        summary = resume(run_dir)
+    assert summary["frames"] == 256
+    assert read_scalar(run_dir, "train/fps")[0].tolist() == BATCHES  # resumed at 128, not restarted at 0
+    assert (checkpoints / "latest").read_text() == f"{256:012d}"
+
+
+def test_saving_twice_at_one_frame_count_keeps_the_latest_pointer_valid(tmp_path):
+    checkpointer = Checkpointer(tmp_path)
+    checkpointer.save({"value": torch.tensor(1)}, 100)
+    checkpointer.save({"value": torch.tensor(2)}, 100)
+    assert checkpointer.latest().name == f"{100:012d}"
+    assert checkpointer.load()["value"].item() == 2
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == [f"{100:012d}", "latest"]
+
+
+def test_a_truncated_latest_checkpoint_falls_back_to_the_previous_intact_one(tmp_path):
+    checkpointer = Checkpointer(tmp_path)
+    checkpointer.save({"value": torch.tensor(1)}, 100)
+    path = checkpointer.save({"value": torch.tensor(2)}, 200) / "state.pt"
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.warns(UserWarning, match="cannot be read"):
+        assert checkpointer.load()["value"].item() == 1
+
+
+class RunsCode:
+    def __reduce__(self):
+        return (os.system, ("echo pwned > pwned.txt",))
+
+
+def test_a_checkpoint_whose_pickle_would_run_code_is_refused(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    checkpointer = Checkpointer(tmp_path)
+    path = checkpointer.save({"value": torch.tensor(1)}, 100) / "state.pt"
+    torch.save({"value": RunsCode()}, path, pickle_protocol=pickle.HIGHEST_PROTOCOL)
+    with pytest.raises(CheckpointError, match="refused"):
+        checkpointer.load()
+    assert not (tmp_path / "pwned.txt").exists()
+
+
+def test_the_replay_buffer_is_checkpointed_exactly_and_only_its_filled_part(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag", "replay_buffer.size=100000"))
+    state = torch.load(run_dir / "checkpoints" / f"{256:012d}" / "replay.pt", weights_only=True)
+    assert state["size"] == 256 and state["data"]["observation"].shape[0] == 256
+    from torchrl_scvar.training.factories import make_replay_buffer
+    from torchrl_scvar.training.run import resolve_settings
+
+    config = resolve_settings(toy_config(run_dir, "replay_buffer.size=100000")).config
+    buffer = make_replay_buffer(config, run_dir)
+    Checkpointer(run_dir).load(buffer)
+    assert len(buffer) == 256 and buffer._writer._cursor == 256
+    torch.testing.assert_close(buffer.storage.get(torch.arange(256))["observation"], state["data"]["observation"])
+
+
+def test_tensorboard_logs_are_trimmed_on_resume(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag", "logger.backend=tensorboard"))
+    shutil.rmtree(run_dir / "checkpoints" / f"{256:012d}")
+    (run_dir / "checkpoints" / "latest").write_text(f"{128:012d}")  # as if killed after the first checkpoint
+    resume(run_dir)
+    events = EventAccumulator(str(next((run_dir / "logs").rglob("events.out.tfevents.*")).parent))
+    events.Reload()
+    assert [event.step for event in events.Scalars("train/fps")] == [64, 128, 192, 256]
+
+
+def test_a_new_run_refuses_the_directory_of_an_existing_one(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag"))
+    with pytest.raises(ConfigError, match=f"resume={run_dir}"):
+        train(toy_config(run_dir, "algorithm=sac_lag"))
+
+
+def test_resuming_a_finished_run_does_nothing(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    first = train(toy_config(run_dir, "algorithm=sac_lag"))
+    summary = resume(run_dir)
+    assert "has finished its 256 frames" in capsys.readouterr().out
+    assert read_scalar(run_dir, "eval/episode_cost")[0].tolist() == [128.0, 256.0]
+    assert summary == first
+
+
+def test_a_resumed_run_follows_its_new_schedules_at_once(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag", "collector.total_frames=128"))
+    resume(run_dir, "collector.total_frames=384", "eval.interval_frames=64")
+    assert read_scalar(run_dir, "eval/episode_cost")[0].tolist() == [128.0, 192.0, 256.0, 320.0, 384.0]
+
+
+def test_a_stop_during_the_updates_logs_and_checkpoints_the_batch_it_counted(tmp_path, monkeypatch):
+    calls = []
+    forward = SafeSACLoss.forward
+
+    def forward_then_stop(self, batch):
+        calls.append(1)
+        if len(calls) == 20:  # in the second batch of updates
+            os.kill(os.getpid(), signal.SIGINT)
+        return forward(self, batch)
+
+    monkeypatch.setattr(SafeSACLoss, "forward", forward_then_stop)
+    run_dir = tmp_path / "run"
+    summary = train(toy_config(run_dir, "algorithm=sac_lag", "collector.total_frames=1024"))
+    assert summary["interrupted"] == 1.0
+    saved = int((run_dir / "checkpoints" / "latest").read_text())
+    frames, updates = read_scalar(run_dir, "train/updates")
+    assert frames.tolist() == [float(f) for f in range(64, saved + 1, 64)]
+    assert updates[-1] == summary["updates"] == 20
+    assert torch.load(run_dir / "checkpoints" / f"{saved:012d}" / "state.pt")["counters"]["updates"] == 20
+
+
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        (["resume=/nonexistent/run"], "resume='/nonexistent/run': no such directory"),
+        (["checkpoint.keep=0"], "checkpoint.keep=0 must be >= 1"),
+        (["collector.backend=glo"], "collector.backend='glo' is not one of ['gloo', 'nccl']"),
+        (["replay_buffer.storage=memmmap"], "replay_buffer.storage='memmmap' is not one of ['memmap', 'memory']"),
+        (["device=gpu"], "device='gpu' is not one of ['cpu', 'cuda', 'cuda:<index>']"),
+    ],
+)
+def test_bad_values_get_one_clear_line_before_any_directory_is_made(tmp_path, overrides, expected):
+    with pytest.raises(ConfigError) as error:
+        train(toy_config(tmp_path / "run", *overrides), overrides)
+    assert expected in str(error.value)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")
+def test_cuda_without_cuda_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="device='cuda' but CUDA is not available here"):
+        train(toy_config(tmp_path / "run", "device=cuda"))
+
+
+def test_resume_refuses_another_algorithm(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag"))
+    with pytest.raises(ConfigError, match="algorithm='gmm_ssac' \\(the run's: 'sac_lag'\\)"):
+        resume(run_dir, "algorithm=gmm_ssac")
+
+
+def test_a_batch_with_a_nan_cost_is_refused_with_its_key():
+    from tests.objectives.helpers import make_batch
+
+    batch = make_batch()
+    check_finite_batch(batch, 0)
+    batch["next", "cost"][3] = float("nan")
+    with pytest.raises(ValueError, match="non-finite values in \\('next', 'cost'\\)"):
+        check_finite_batch(batch, 512)
