@@ -189,3 +189,24 @@ def test_a_batch_with_a_nan_cost_is_refused_with_its_key():
     batch["next", "cost"][3] = float("nan")
     with pytest.raises(ValueError, match="non-finite values in \\('next', 'cost'\\)"):
         check_finite_batch(batch, 512)
+
+
+def test_an_exported_agent_loads_weights_only_and_acts_as_trained(tmp_path):
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_scvar.training.export import export_agent, load_agent, main
+
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=gmm_ssac"))
+    path = main([str(run_dir), str(tmp_path / "agent.pt")])
+    assert set(torch.load(path, weights_only=True)) == {"config", "loss"}
+    loss, actor, config = load_agent(path)
+    assert config.algorithm == "gmm_ssac"
+    state = Checkpointer(run_dir).load()["agent"]["loss"]
+    for key, value in loss.state_dict().items():
+        torch.testing.assert_close(value, state[key])
+    observation = TensorDict({"observation": torch.eye(16)[:2]}, [2])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        assert actor(observation)["action"].shape == (2, 1)
+    assert export_agent(run_dir, tmp_path / "again.pt").is_file()

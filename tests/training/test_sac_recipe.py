@@ -212,3 +212,24 @@ def test_wandb_logs_offline_by_default(tmp_path):
     (record,) = (run_dir / "logs").rglob("offline-run-*/run-*.wandb")
     # The run file (wandb's protobuf records) holds every logged scalar by name.
     assert all(name in record.read_bytes() for name in (b"eval/episode_cost", b"train/fps", b"loss/loss_actor"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["distributed", "ray"])
+def test_worker_collectors_shut_down_quietly(tmp_path, kind):
+    result = subprocess.run(
+        recipe_command(
+            tmp_path / "run",
+            f"collector.kind={kind}",
+            "collector.num_workers=2",
+            "algorithm=sac_lag",
+            f"collector.tcp_port={10300 + os.getpid() % 500}",
+        ),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    output = result.stdout + result.stderr
+    assert "terminate called" not in output and "policy=ProbabilisticActor(" not in output
+    assert len(output.splitlines()) < 12, output

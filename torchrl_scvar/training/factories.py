@@ -221,9 +221,10 @@ def _ray_collector(config: Mapping, policy, common: dict):
         policy,
         **common,
         sync=True,
-        ray_init_config={"address": address}
+        # Workers' stdout stays in Ray's logs: each prints its collector's repr (~70 lines) when it starts.
+        ray_init_config={"address": address, "log_to_driver": False}
         if address
-        else {"num_cpus": max(workers, 1) + 1, "include_dashboard": False},
+        else {"num_cpus": max(workers, 1) + 1, "include_dashboard": False, "log_to_driver": False},
     )
 
 

@@ -1,0 +1,58 @@
+"""A trained agent as one weights-only file to share: the loss's tensors (actor, critics, targets, dual weight) and
+the run's configuration, loadable with ``torch.load(weights_only=True)``, which runs no code.
+
+    python -m torchrl_scvar.training.export RUN_DIR agent.pt    # the run's latest checkpoint
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+from torchrl_scvar.envs import make_env
+from torchrl_scvar.objectives import ALGORITHMS
+from torchrl_scvar.training.checkpoint import Checkpointer
+from torchrl_scvar.training.config import resolve_settings
+from torchrl_scvar.training.factories import make_ppo_loss, make_sac_loss
+
+__all__ = ["export_agent", "load_agent"]
+
+
+def export_agent(run_dir: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """Write the latest checkpoint's loss (every network of the agent) and the run's configuration to ``path``."""
+    state = Checkpointer(run_dir).load()
+    path = Path(path)
+    torch.save({"config": state["config"], "loss": state["agent"]["loss"]}, path)
+    return path
+
+
+def load_agent(path: str | os.PathLike):
+    """``(loss, actor, config)`` of an exported agent: the preset's loss rebuilt from the configuration and loaded
+    with the exported tensors; ``actor`` acts in the env the configuration names."""
+    exported = torch.load(path, weights_only=True)
+    config = OmegaConf.create(exported["config"])
+    settings = resolve_settings(config)
+    env = make_env(config.env, num_envs=config.collector.num_envs)
+    make_loss = make_sac_loss if config.algorithm in ALGORITHMS else make_ppo_loss
+    loss, actor = make_loss(settings, env)
+    env.close()
+    loss.load_state_dict(exported["loss"])
+    return loss, actor, config
+
+
+def main(argv=None) -> Path:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("path", type=Path)
+    args = parser.parse_args(argv)
+    path = export_agent(args.run_dir, args.path)
+    print(path)
+    return path
+
+
+if __name__ == "__main__":
+    main()
