@@ -9,8 +9,11 @@ from collections.abc import Callable
 import torch
 
 
-def median_ms(function: Callable[[], object], device: torch.device, repeats: int = 200, warmup: int = 20) -> float:
-    """Median wall time of ``function()`` in milliseconds."""
+def median_ms(
+    function: Callable[[], object], device: torch.device, repeats: int = 200, warmup: int = 20
+) -> tuple[float, float]:
+    """Median wall time and median process CPU time of ``function()`` in milliseconds (on CUDA both are wall times
+    after a synchronisation)."""
 
     def synchronize() -> None:
         if device.type == "cuda":
@@ -19,34 +22,36 @@ def median_ms(function: Callable[[], object], device: torch.device, repeats: int
     for _ in range(warmup):
         function()
     synchronize()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         function()
         synchronize()
-        times.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(times)
+        wall.append((time.perf_counter() - start) * 1e3)
+        cpu.append((time.process_time() - start_cpu) * 1e3)
+    return statistics.median(wall), statistics.median(wall if device.type == "cuda" else cpu)
 
 
 def paired_ratios(
     updates: dict, reference: str, device: torch.device, rounds: int, unit: str = "update"
 ) -> dict[str, float]:
-    """Print each case's median time and its median ratio to ``reference``, from rounds of a few calls of every case
-    in turn: the machine's slow spells hit all cases of a round alike, so per-round ratios are steadier than times.
-    Returns the median times in ms."""
-    times = {name: [] for name in updates}
-    ratios = {name: [] for name in updates}
+    """Print each case's median time and its median ratio to ``reference``, in process CPU time and in wall time,
+    from rounds of a few calls of every case in turn: the machine's slow spells hit all cases of a round alike, so
+    per-round ratios are steadier than times. Returns the median CPU times in ms (wall times on CUDA)."""
+    times = {name: {"cpu": [], "wall": []} for name in updates}
+    ratios = {name: {"cpu": [], "wall": []} for name in updates}
     for _ in range(rounds):
         round_times = {name: median_ms(update, device, repeats=5, warmup=1) for name, update in updates.items()}
-        for name, elapsed in round_times.items():
-            times[name].append(elapsed)
-            ratios[name].append(elapsed / round_times[reference])
+        for name, (wall, cpu) in round_times.items():
+            for clock, value, index in (("wall", wall, 0), ("cpu", cpu, 1)):
+                times[name][clock].append(value)
+                ratios[name][clock].append(value / round_times[reference][index])
+    print(f"median of {rounds} paired rounds; ratios to {reference}")
     for name in updates:
-        print(
-            f"{name:14s} {statistics.median(times[name]):7.2f} ms/{unit}   "
-            f"{statistics.median(ratios[name]):5.2f}x {reference} (median of {rounds} paired rounds)"
-        )
-    return {name: statistics.median(values) for name, values in times.items()}
+        cpu, wall = (statistics.median(times[name][clock]) for clock in ("cpu", "wall"))
+        cpu_ratio, wall_ratio = (statistics.median(ratios[name][clock]) for clock in ("cpu", "wall"))
+        print(f"{name:14s} CPU {cpu:7.2f} ms/{unit} {cpu_ratio:5.2f}x   wall {wall:7.2f} ms/{unit} {wall_ratio:5.2f}x")
+    return {name: statistics.median(values["cpu"]) for name, values in times.items()}
 
 
 def describe_machine(device: torch.device) -> str:

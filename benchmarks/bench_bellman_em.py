@@ -22,7 +22,9 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=500)
     parser.add_argument("--components", type=int, default=4)
     parser.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc thresholds alone")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     tuned = not args.default_allocator and configure_cpu_allocator()
     generator = torch.Generator().manual_seed(0)
@@ -42,7 +44,7 @@ def main() -> None:
     for validate in (True, False):
         set_validate_args(validate)
         for method in ("allocate", "stratified"):
-            elapsed = median_ms(
+            wall, cpu = median_ms(
                 lambda method=method: bellman_em_target(
                     *current, *target, cost, terminated, gamma=0.99, blend=0.6, num_samples=args.samples, method=method
                 ),
@@ -50,11 +52,11 @@ def main() -> None:
             )
             print(
                 f"bellman_em_target  B={args.batch} M={args.samples} K={args.components} {method:10s} "
-                f"validate={validate!s:5s}: {elapsed:6.2f} ms"
+                f"validate={validate!s:5s}: CPU {cpu:6.2f} ms, wall {wall:6.2f} ms"
             )
     set_validate_args(True)
-    sac = median_ms(make_sac_update("sac", device, args.batch), device, repeats=100)
-    print(f"one plain SAC update (256x256, batch {args.batch}):                      {sac:6.2f} ms")
+    wall, cpu = median_ms(make_sac_update("sac", device, args.batch), device, repeats=100)
+    print(f"one plain SAC update (256x256, batch {args.batch}): CPU {cpu:6.2f} ms, wall {wall:6.2f} ms")
 
 
 if __name__ == "__main__":

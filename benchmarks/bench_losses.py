@@ -1,8 +1,10 @@
-"""Per-update time of GMM-SSAC (K = 2, 4, 8) against SAC-Lag and SAC on one batch (256) and 256x256 networks,
-measured in one run. Goals: on 2 CPU cores at most 1.25x SAC-Lag at K = 4 and 1.45x at K = 8; on a GPU at most
-1.10x at K = 4. Paper anchor (RTX 3090, whole training): 1.20x and 1.39x.
+"""Per-update cost of GMM-SSAC (K = 2, 4, 8) against SAC-Lag and SAC on one batch (256) and 256x256 networks,
+Hopper-sized (11-dim observations, 3-dim actions), in interleaved rounds within one run: process CPU time with one
+intra-op thread (the default; the steadiest on a shared machine) and wall time. Targets (issue 11): gmm_ssac at
+most 1.15x sac_lag at K = 4 and 1.3x at K = 8; sac_lag / sac within 5% of its multiply-add ratio, printed beside it
+(the extra cost-critic passes over SAC's own; the paper: 1.20x at K = 4 on an RTX 3090, whole training).
 
-    python benchmarks/bench_losses.py [--device cuda] [--default-allocator]
+    python -m benchmarks.bench_losses [--threads 1] [--rounds 40] [--device cuda] [--default-allocator]
 """
 
 from __future__ import annotations
@@ -23,14 +25,40 @@ CASES = [
 ]
 
 
+def linear_macs(module: torch.nn.Module) -> int:
+    """Multiply-adds of one forward pass of the module's linear layers, per sample."""
+    return sum(
+        layer.in_features * layer.out_features for layer in module.modules() if isinstance(layer, torch.nn.Linear)
+    )
+
+
+def multiply_add_ratio(observation_dim: int = 11, action_dim: int = 3, hidden=(256, 256)) -> float:
+    """sac_lag / sac in multiply-adds per sample. SAC: a' ~ pi(s') and two target Q's (forward), two Q's forward
+    and backward (3x), the actor forward and backward (3x) through two Q's forward and backward to the action (2x):
+    4 A + 12 Q. SAC-Lag adds its cost critic C at (s, a) forward and backward (3x), at (s', a') forward (1x, a'
+    reused from SAC's target) and at (s, pi(s)) forward and backward to the action (2x): 6 C."""
+    from torchrl.data import Bounded
+
+    from torchrl_scvar.modules import make_actor, make_cost_critic, make_qvalue
+
+    spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
+    actor = linear_macs(make_actor(observation_dim, spec, hidden))
+    qvalue = linear_macs(make_qvalue(observation_dim, action_dim, hidden))
+    cost = linear_macs(make_cost_critic("scalar", observation_dim + action_dim, hidden))
+    sac = 4 * actor + 12 * qvalue
+    return (sac + 6 * cost) / sac
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--rounds", type=int, default=40)
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     parser.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc thresholds alone")
     args = parser.parse_args()
     device = torch.device(args.device)
+    torch.set_num_threads(args.threads)
     tuned = not args.default_allocator and configure_cpu_allocator()
     print(f"# {describe_machine(device)}; glibc allocator tuned: {tuned}")
     updates = {
@@ -38,6 +66,7 @@ def main() -> None:
         for name, kw in CASES
     }
     paired_ratios(updates, "sac_lag", device, args.rounds)
+    print(f"sac_lag / sac in multiply-adds per sample: {multiply_add_ratio():.3f}")
 
 
 if __name__ == "__main__":

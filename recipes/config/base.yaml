@@ -14,6 +14,7 @@ threshold: null            # d; null: Eq. 19 from D, T and gamma
 run_dir: null              # null: runs/<algorithm>-<env>-s<seed>-<time>
 resume: null               # a run directory to continue
 progress_bar: true
+threads: null              # torch intra-op threads; null: torch's default (one per core). Use 1 when other work shares the cores (docs/benchmarks.md)
 
 network:
   hidden_size: 256

@@ -59,3 +59,22 @@ def test_the_gmm_target_moves_towards_the_target_mixture_bellman_image():
     mean = (target_loc * target_weight).sum(-1)
     torch.testing.assert_close(mean.mean(), expected.mean(), rtol=0.01, atol=0.0)
     assert (mean - current_mean).mean() > 20  # the + 50 of the target mixture shows
+
+
+def test_the_cost_critic_bootstraps_at_the_next_action_sac_drew_for_its_own_target(monkeypatch):
+    import torchrl.objectives.sac as torchrl_sac
+
+    import torchrl_scvar.objectives.safe_sac as safe_sac
+
+    draws = []
+    real = torchrl_sac.compute_rsample_log_prob
+
+    def counting(distribution):
+        draws.append(1)
+        return real(distribution)
+
+    monkeypatch.setattr(torchrl_sac, "compute_rsample_log_prob", counting)
+    monkeypatch.setattr(safe_sac, "compute_rsample_log_prob", counting)
+    loss = make_loss("sac_lag")
+    loss(make_batch())
+    assert len(draws) == 2  # a' for SAC's target (reused by the cost critic) and a ~ pi(s) for the actor

@@ -257,3 +257,11 @@ def test_a_batch_without_cost_gets_a_clear_error():
     loss.set_keys(cost="penalty")
     batch.set(("next", "penalty"), torch.zeros(32, 1))
     assert torch.isfinite(loss(batch)["loss_cost_critic"])
+
+
+def test_a_batch_of_another_size_gets_a_clear_error():
+    loss = make_loss("gmm_ssac")
+    batch = make_batch()
+    batch["observation"] = torch.randn(32, OBSERVATION_DIM + 3)
+    with pytest.raises(ValueError, match="built for inputs of 7 features"):
+        loss(batch)

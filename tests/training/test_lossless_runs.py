@@ -29,7 +29,7 @@ def test_resuming_a_run_killed_before_its_first_checkpoint_logs_every_batch_once
     shutil.rmtree(run_dir / "checkpoints")  # as if killed before its first checkpoint, its rows logged
     summary = resume(run_dir)
     assert summary["frames"] == 256
-    assert read_scalar(run_dir, "train/fps")[0].tolist() == BATCHES
+    assert read_scalar(run_dir, "train/updates")[0].tolist() == BATCHES
     assert read_scalar(run_dir, "eval/episode_cost")[0].tolist() == [128.0, 256.0]
 
 
@@ -42,7 +42,7 @@ def test_a_latest_pointer_to_a_missing_checkpoint_falls_back_to_the_previous_one
     with pytest.warns(UserWarning, match="names a missing checkpoint"):
         summary = resume(run_dir)
     assert summary["frames"] == 256
-    assert read_scalar(run_dir, "train/fps")[0].tolist() == BATCHES  # resumed at 128, not restarted at 0
+    assert read_scalar(run_dir, "train/updates")[0].tolist() == BATCHES  # resumed at 128, not restarted at 0
     assert (checkpoints / "latest").read_text() == f"{256:012d}"
 
 
@@ -104,7 +104,7 @@ def test_tensorboard_logs_are_trimmed_on_resume(tmp_path):
     resume(run_dir)
     events = EventAccumulator(str(next((run_dir / "logs").rglob("events.out.tfevents.*")).parent))
     events.Reload()
-    assert [event.step for event in events.Scalars("train/fps")] == [64, 128, 192, 256]
+    assert [event.step for event in events.Scalars("train/updates")] == [64, 128, 192, 256]
 
 
 def test_a_new_run_refuses_the_directory_of_an_existing_one(tmp_path):
@@ -117,6 +117,8 @@ def test_a_new_run_refuses_the_directory_of_an_existing_one(tmp_path):
 def test_resuming_a_finished_run_does_nothing(tmp_path, capsys):
     run_dir = tmp_path / "run"
     first = train(toy_config(run_dir, "algorithm=sac_lag"))
+    printed = capsys.readouterr().out
+    assert f"run directory: {run_dir}" in printed and f"finished at 256 frames: {run_dir}" in printed
     summary = resume(run_dir)
     assert "has finished its 256 frames" in capsys.readouterr().out
     assert read_scalar(run_dir, "eval/episode_cost")[0].tolist() == [128.0, 256.0]

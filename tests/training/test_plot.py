@@ -36,3 +36,18 @@ def test_plots_are_written_as_images_one_panel_row_per_env(tmp_path):
 def test_plot_refuses_a_directory_that_is_not_a_run(tmp_path):
     with pytest.raises(SystemExit):
         plot_main([str(tmp_path)])
+
+
+def test_the_pairs_are_distinct_even_when_the_first_copy_has_not_finished_its_episode():
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_scvar.training.plot import pairs_along_episode
+
+    # Two copies, 10 steps; the second copy's episode ended (the rollout stopped), the first copy's had not.
+    done = torch.zeros(2, 10, 1, dtype=torch.bool)
+    done[1, 4] = True
+    rollout = TensorDict({"step": torch.arange(10).expand(2, 10), "next": {"done": done}}, [2, 10])
+    assert pairs_along_episode(rollout, 4)["step"].tolist() == [0, 3, 6, 9]
+    done[0, 5] = True
+    assert pairs_along_episode(rollout, 4)["step"].tolist() == [0, 2, 3, 5]

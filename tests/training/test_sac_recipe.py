@@ -211,7 +211,7 @@ def test_wandb_logs_offline_by_default(tmp_path):
     run(toy_config(run_dir, "algorithm=sac", "logger.backend=wandb"))
     (record,) = (run_dir / "logs").rglob("offline-run-*/run-*.wandb")
     # The run file (wandb's protobuf records) holds every logged scalar by name.
-    assert all(name in record.read_bytes() for name in (b"eval/episode_cost", b"train/fps", b"loss/loss_actor"))
+    assert all(name in record.read_bytes() for name in (b"eval/episode_cost", b"train/updates", b"loss/loss_actor"))
 
 
 @pytest.mark.slow

@@ -168,6 +168,21 @@ class ConstraintHost:
         self._vmap_cost_critic = (
             _vmap_func(self.cost_critic_network, (None, 0), randomness="different") if members > 1 else None
         )
+        first_layer = next((m for m in constraint.cost_critic.network.modules() if isinstance(m, nn.Linear)), None)
+        self._cost_critic_in_features = None if first_layer is None else first_layer.in_features
+
+    def _check_input_sizes(self, tensordict: TensorDictBase) -> None:
+        """Raise a ``ValueError`` naming the sizes when the batch's entries do not fit the cost critic's input layer
+        (a shape check, no computation), instead of a matrix-product error deep in torch."""
+        if self.constraint is None or self._cost_critic_in_features is None:
+            return
+        keys = list(self.cost_critic_network.in_keys)
+        sizes = {key: tensordict.get(key).shape[-1] for key in keys if key in tensordict.keys(include_nested=True)}
+        if len(sizes) == len(keys) and sum(sizes.values()) != self._cost_critic_in_features:
+            raise ValueError(
+                f"the networks were built for inputs of {self._cost_critic_in_features} features in all "
+                f"({' + '.join(map(str, keys))}); the batch has {sizes}: is it from another environment?"
+            )
 
     @property
     def out_keys(self) -> list[str]:
@@ -363,6 +378,7 @@ class ConstrainedLoss(ConstraintHost):
 
     @validation(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        self._check_input_sizes(tensordict)
         out = super().forward(tensordict.copy())
         action_key = self.tensor_keys.action
         critic_batch = tensordict.copy()

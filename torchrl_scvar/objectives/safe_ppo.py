@@ -110,6 +110,7 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
         if self.constraint is None:
             return tensordict
         constraint = self.constraint
+        self._check_input_sizes(tensordict)
         with validation(False):
             prediction = self.cost_critic_prediction(tensordict)
             risk = constraint.risk(*constraint.cost_critic.mixture(prediction)).unsqueeze(-1)

@@ -116,21 +116,31 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             "risk_level": risk_level,
         }
 
-    def _next_action(self, tensordict: TensorDictBase) -> Tensor:
-        """a' ~ pi(.|s'), without gradient: the cost critic's bootstrap action."""
-        with (
-            torch.no_grad(),
-            set_exploration_type(ExplorationType.RANDOM),
-            self.actor_network_params.to_module(self.actor_network, preserve_module_state=False),
-        ):
-            next_input = tensordict.get("next").select(*self.actor_network.in_keys, strict=False).copy()
-            next_action, _ = compute_rsample_log_prob(self.actor_network.get_dist(next_input))
-        return next_action
+    def qvalue_v2_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
+        """SACLoss's Q loss; with a constraint its metadata also holds ``next_action``, the a' ~ pi(s') that SAC's
+        target drew, which the cost critic's bootstrap reuses (one actor pass on s' less). SACLoss evaluates its
+        target critics on a copy of ``("next")`` holding that action; it is read there as it goes by."""
+        if self.constraint is None:
+            return super().qvalue_v2_loss(tensordict)
+        vmapped, seen = self._vmap_qnetworkN0, {}
+
+        def recording(inputs, params):
+            if params is self.target_qvalue_network_params:
+                seen["next_action"] = inputs.get(self.tensor_keys.action)
+            return vmapped(inputs, params)
+
+        self._vmap_qnetworkN0 = recording
+        try:
+            loss, metadata = super().qvalue_v2_loss(tensordict)
+        finally:
+            self._vmap_qnetworkN0 = vmapped
+        return loss, {**metadata, **seen}
 
     @validation(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         if self.constraint is None:
             return super().forward(tensordict)
+        self._check_input_sizes(tensordict)
         # SAC's own terms first, in SACLoss's order (and random draws): with kappa = 0 they equal SACLoss's.
         loss_qvalue, value_metadata = self.qvalue_v2_loss(tensordict)
         # One critic pass at the batch's actions serves its regression, the dual and the diagnostics.
@@ -143,7 +153,7 @@ class SafeSACLoss(ConstraintHost, SACLoss):
         tensordict.set(self.tensor_keys.priority, value_metadata["td_error"])
 
         critic_batch = tensordict.copy()
-        critic_batch.set(("next", self.tensor_keys.action), self._next_action(tensordict))
+        critic_batch.set(("next", self.tensor_keys.action), value_metadata["next_action"])
         risk_level = actor_metadata["risk_level"]
         terms = self.constraint_terms(
             critic_batch,

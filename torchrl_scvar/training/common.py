@@ -6,6 +6,7 @@ from __future__ import annotations
 import random
 import signal
 import sys
+import time
 from collections.abc import Mapping
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,6 +20,7 @@ from torchrl_scvar.envs import make_env
 
 __all__ = [
     "ProgressBar",
+    "TrainingClock",
     "episode_statistics",
     "evaluate",
     "log_scalars",
@@ -133,22 +135,73 @@ def stop_requested() -> bool:
     return bool(_stop_requests)
 
 
+class TrainingClock:
+    """Frames/s and updates/s of the training phase alone: the random warm-up (no updates, so several times faster)
+    is timed as its own phase and never mixed into the training rates or the ETA."""
+
+    def __init__(self, frames: int, updates: int, warmup_frames: int) -> None:
+        self.warmup_frames = warmup_frames
+        self._start = (time.perf_counter(), frames, updates)
+        self._training_start = None if frames < warmup_frames else self._start
+
+    def phase(self, frames: int) -> str:
+        return "warm-up" if frames <= self.warmup_frames else "training"
+
+    def tick(self, frames: int, updates: int) -> dict[str, float]:
+        """The rates after a batch: ``warmup_fps`` during the warm-up; ``fps`` and ``updates_per_s`` of the
+        training phase from its second batch on (its first starts the clock, as the warm-up's last batch ends)."""
+        now = time.perf_counter()
+        if frames <= self.warmup_frames:
+            start, start_frames, _ = self._start
+            return {"warmup_fps": (frames - start_frames) / max(now - start, 1e-9)}
+        if self._training_start is None:
+            self._training_start = (now, frames, updates)
+            return {}
+        start, start_frames, start_updates = self._training_start
+        elapsed = max(now - start, 1e-9)
+        return {"fps": (frames - start_frames) / elapsed, "updates_per_s": (updates - start_updates) / elapsed}
+
+
 class ProgressBar:
-    """tqdm over frames: frames/s, recent episode reward and cost, and kappa."""
+    """tqdm over frames: the phase (warm-up or training), the training phase's frames/s and updates/s and the ETA
+    they give (tqdm's own rate would mix in the faster warm-up), recent episode reward and cost, and kappa."""
 
     def __init__(self, total: int, initial: int, enabled: bool) -> None:
         from tqdm import tqdm
 
-        self.bar = tqdm(total=total, initial=initial, disable=not enabled, unit="frames", dynamic_ncols=True)
-        self.recent: dict[str, float] = {}
+        self.total, self.frames = total, initial
+        self.bar = tqdm(
+            total=total,
+            initial=initial,
+            disable=not enabled,
+            unit="frames",
+            dynamic_ncols=True,
+            bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",
+        )
+        self.recent: dict[str, str] = {}
 
-    def update(self, frames: int, **values: float) -> None:
-        self.recent.update({k: v for k, v in values.items() if v is not None})
-        self.bar.set_postfix({k: f"{v:.3g}" for k, v in self.recent.items()}, refresh=False)
+    def update(self, frames: int, phase: str, rates: dict[str, float], **values: float | None) -> None:
         self.bar.update(frames)
+        self.frames += frames
+        self.recent["phase"] = phase
+        if "fps" in rates:
+            left = (self.total - self.frames) / max(rates["fps"], 1e-9)
+            self.recent.update(fps=f"{rates['fps']:.3g}", upd_s=f"{rates['updates_per_s']:.3g}", eta=_duration(left))
+        elif "warmup_fps" in rates:
+            self.recent["fps"] = f"{rates['warmup_fps']:.3g}"
+        else:  # the first training batch: the warm-up's rate no longer holds, the training one is not known yet
+            self.recent.pop("fps", None)
+        self.recent.update({k: f"{v:.3g}" for k, v in values.items() if v is not None})
+        self.bar.set_postfix(self.recent, refresh=True)
 
     def close(self) -> None:
         self.bar.close()
+
+
+def _duration(seconds: float) -> str:
+    minutes, seconds = divmod(int(seconds), 60)
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{seconds:02d}s"
 
 
 def close_quietly(*objects) -> None:

@@ -48,6 +48,7 @@ class Number:
 COMMON_NUMBERS = {
     "gamma": Number(0, 1, open_low=True),
     "seed": Number(0, integer=True),
+    "threads": Number(1, integer=True, allow_none=True),
     "cost_limit": Number(0, allow_none=True),
     "horizon": Number(1, integer=True, allow_none=True),
     "threshold": Number(0, allow_none=True),

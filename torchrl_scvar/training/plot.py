@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-__all__ = ["plot_cost_distributions", "plot_curves", "plot_training_cost_phases", "read_scalar"]
+__all__ = ["pairs_along_episode", "plot_cost_distributions", "plot_curves", "plot_training_cost_phases", "read_scalar"]
 
 
 def _pyplot():
@@ -123,6 +123,16 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
     return path
 
 
+def pairs_along_episode(episode, pairs: int):
+    """Up to ``pairs`` distinct state-action pairs spread evenly along the first copy's first episode of a rollout
+    ``[*copies, time]`` (the whole rollout where that copy's episode had not ended)."""
+    episode = episode.reshape(-1, episode.shape[-1])[0] if episode.ndim > 1 else episode
+    done = episode["next", "done"].reshape(len(episode))
+    if bool(done.any()):
+        episode = episode[: int(done.float().argmax()) + 1]
+    return episode[torch.linspace(0, len(episode) - 1, pairs).round().long().unique()]
+
+
 def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
     """The GMM critic's cost-return mixture at ``pairs`` state-action pairs along one deterministic episode of the
     run's final policy: each weighted component, the mixture, SCVaR and the threshold d. None for runs without a
@@ -148,11 +158,7 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
     constraint = loss.constraint
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         episode = env.rollout(int(config.horizon or env.horizon), actor)
-        episode = episode[0] if episode.ndim > 1 else episode  # the first copy of a batched env
-        done = episode["next", "done"][:, 0]
-        if bool(done.any()):  # up to the copy's first episode end
-            episode = episode[: int(done.float().argmax()) + 1]
-        chosen = episode[torch.linspace(0, len(episode) - 1, pairs).round().long().unique()]
+        chosen = pairs_along_episode(episode, pairs)
         pairs = len(chosen)
         loc, scale, weight = loss.cost_distribution(chosen)
         level = getattr(constraint.risk, "alpha", None) or 1.0

@@ -18,6 +18,7 @@ from tensordict import TensorDictBase
 from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError, restore_rng_state, rng_state
 from torchrl_scvar.training.common import (
     ProgressBar,
+    TrainingClock,
     close_quietly,
     episode_statistics,
     evaluate,
@@ -127,7 +128,7 @@ class Run:
         self._replay_buffer = None
         self._logger = None
         self._progress: ProgressBar | None = None
-        self._clock: tuple[float, int] = (time.perf_counter(), 0)
+        self._clock: TrainingClock | None = None
         self._batch_start = 0
         self._saved_at: int | None = None
         self._evaluated_at: int | None = None
@@ -142,6 +143,8 @@ class Run:
         config, directory, resumed = prepare_run(config, overrides)
         validate_config(config, accepted)
         configure_cpu_allocator()
+        if config.threads is not None:
+            torch.set_num_threads(config.threads)
         seed_everything(config.seed)
         print(f"{'resuming' if resumed else 'run directory'}: {directory}", flush=True)
         return cls(resolve_settings(config), directory, resumed)
@@ -231,7 +234,8 @@ class Run:
         """The collector's batches, each checked and counted in :attr:`frames` before it is handed over; the
         collector and the progress bar are closed when the iteration ends."""
         self._progress = ProgressBar(self.config.collector.total_frames, self.frames, self.config.progress_bar)
-        self._clock = (time.perf_counter(), self.frames)
+        warmup = self.config.collector.get("init_random_frames", 0)
+        self._clock = TrainingClock(self.frames, self.updates, warmup)
         try:
             with stop_at_safe_points():
                 for data in collector:
@@ -253,18 +257,19 @@ class Run:
         log_scalars(self.logger, prefix, values, self.frames)
 
     def log_batch(self, data: TensorDictBase, out: TensorDictBase | None) -> None:
-        """Log the batch's episodes, the last update's losses and diagnostics, frames/s and updates; refresh the
-        progress bar."""
+        """Log the batch's episodes, the last update's losses and diagnostics, the rates of the current phase
+        (:class:`~torchrl_scvar.training.common.TrainingClock`) and the update count; refresh the progress bar."""
         if out is not None:
             self.log("loss", out.detach())
         statistics = episode_statistics(data, self.settings.cost_limit)
         self.log("train", statistics)
-        start, start_frames = self._clock
-        speed = (self.frames - start_frames) / (time.perf_counter() - start)
-        self.log("train", {"fps": speed, "updates": self.updates})
+        rates = self._clock.tick(self.frames, self.updates)
+        self.log("train", {**rates, "updates": self.updates})
         kappa = out.get("kappa", None) if out is not None else None
         self._progress.update(
             data.numel(),
+            self._clock.phase(self.frames),
+            rates,
             reward=statistics.get("episode_reward"),
             cost=statistics.get("episode_cost"),
             kappa=None if kappa is None else kappa.item(),
