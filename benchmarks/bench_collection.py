@@ -1,15 +1,15 @@
 """Collection speed on HopperVelocity: the raw gymnasium env, the recipe's single-process collector (one env, and
-``--num-envs`` copies stepped as one batched env), two worker processes, and full GMM-SSAC training, all measured in
-one run. Goal: the collector's overhead above the raw env under 30% single-process.
+``--num-envs`` copies stepped as one batched env), and two worker processes, all measured in one run
+(training speed: ``benchmarks/bench_training.py``). Goal: the collector's overhead above the raw env under 30%
+single-process.
 
-    python -m benchmarks.bench_collection [--frames 20000] [--num-envs 32] [--train-frames 3000]
+    python -m benchmarks.bench_collection [--frames 20000] [--num-envs 32]
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
-import tempfile
 import time
 
 import gymnasium
@@ -21,7 +21,6 @@ from torchrl.envs.utils import RandomPolicy
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.envs.velocity import make_velocity_task
 from torchrl_scvar.training.factories import make_collector
-from torchrl_scvar.training.plot import read_scalar
 
 RECIPES = __import__("pathlib").Path(__file__).resolve().parents[1] / "recipes"
 
@@ -85,31 +84,10 @@ def collector_frames_per_second(kind: str, frames: int, num_envs: int = 1) -> fl
     return collected / elapsed
 
 
-def training_frames_per_second(frames: int) -> float:
-    from recipes.sac_scvar import train as run
-
-    with tempfile.TemporaryDirectory() as run_dir:
-        run(
-            recipe_config(
-                f"run_dir={run_dir}/run",
-                f"collector.total_frames={frames}",
-                "collector.init_random_frames=1000",
-                f"eval.interval_frames={frames}",
-                "eval.episodes=1",
-                f"checkpoint.interval_frames={frames}",
-                "replay_buffer.size=10000",
-                "progress_bar=false",
-            )
-        )
-        _, fps = read_scalar(f"{run_dir}/run", "train/fps")
-    return float(fps[-1])
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=20000)
     parser.add_argument("--num-envs", type=int, default=32)
-    parser.add_argument("--train-frames", type=int, default=3000)
     args = parser.parse_args()
     from torchrl.envs import GymEnv
 
@@ -141,8 +119,6 @@ def main() -> None:
     rows.append(("recipe collector, 2 worker processes (multi_sync)", multi, f"{multi / single:.2f}x single"))
     for name, speed, note in rows:
         print(f"{name:<58} {speed:8.0f} frames/s  overhead above the raw env {100 * (1 - speed / raw):3.0f}%  {note}")
-    train = training_frames_per_second(args.train_frames)
-    print(f"{'full GMM-SSAC training (UTD 1, 256x256, M = 500)':<58} {train:8.1f} frames/s")
 
 
 if __name__ == "__main__":

@@ -17,7 +17,7 @@ from torchrl.objectives import SoftUpdate
 
 from benchmarks._timing import describe_machine, paired_ratios, random_transitions
 from torchrl_scvar.modules import make_actor, make_value
-from torchrl_scvar.objectives import make_safe_ppo_loss
+from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss
 from torchrl_scvar.utils import configure_cpu_allocator
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3
@@ -29,7 +29,12 @@ def make_ppo_case(algorithm: str, device: torch.device, batch_size: int, minibat
     spec = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
     actor = make_actor(OBSERVATION_DIM, spec, return_log_prob=True)
     loss = make_safe_ppo_loss(
-        algorithm, actor, make_value(OBSERVATION_DIM), observation_dim=OBSERVATION_DIM, threshold=2.5, **kwargs
+        algorithm,
+        actor,
+        make_value(OBSERVATION_DIM),
+        observation_dim=OBSERVATION_DIM,
+        threshold=2.5,
+        options=ConstraintOptions(**kwargs),
     ).to(device)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     updater = SoftUpdate(loss, tau=0.05) if loss.constraint is not None else None

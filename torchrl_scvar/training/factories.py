@@ -191,7 +191,8 @@ def _multi_process_collector(cls):
     def build(config: Mapping, policy, common: dict):
         # Workers keep their own copy of the weights, replaced whole on update_policy_weights_(): with the default
         # (shared in place) a worker can act with half of an optimizer step applied.
-        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)}
+        # (A policy without weights, e.g. TorchRL's RandomPolicy, has nothing to sync.)
+        schemes = {"policy": SharedMemWeightSyncScheme(atomic=True)} if isinstance(policy, torch.nn.Module) else None
         return cls(_worker_factories(config), policy, **common, device=config["device"], weight_sync_schemes=schemes)
 
     return build
