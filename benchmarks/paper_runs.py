@@ -1,0 +1,351 @@
+"""The paper's tasks at a budget that fits: a declared grid of cells (env, algorithm, options, seed, frame budget),
+run cell by cell, each resumable from its checkpoint, with the small results of each finished cell committed under
+``results/paper/`` and ``docs/results.md`` rebuilt from them alone.
+
+    python -m benchmarks.paper_runs status                       # done / partial / pending cells
+    python -m benchmarks.paper_runs run --parallel 2             # pending cells, two local processes, one thread each
+    python -m benchmarks.paper_runs run --stop-after 150         # stop (at a safe point, checkpointed) after 150 min
+    python -m benchmarks.paper_runs run --ray auto               # one cell per Ray task on a cluster
+    python -m benchmarks.paper_runs report                       # docs/results.md and its figures from results/
+
+Checkpoints live in the ignored run directory (``runs/paper/<cell>``); a stopped or killed cell resumes there. A
+finished cell's outputs (its configuration, the eval and training-cost CSVs, a summary JSON) are copied to
+``results/paper/<cell>/`` in the layout of a run directory, so the plots read them like runs; commit them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CSV_LOGS = "logs/train/scalars"
+KEPT_LOGS = ("eval/episode_reward", "eval/episode_cost", "eval/violation_rate", "train/episode_cost", "train/fps")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One training run of the grid."""
+
+    env: str
+    algorithm: str
+    seed: int
+    frames: int
+    options: tuple[str, ...] = ()
+    label: str = ""
+    """What the row is called in the tables (default: the algorithm)."""
+    recipe: str = "sac_scvar"
+
+    @property
+    def name(self) -> str:
+        return f"{self.env}-{self.label or self.algorithm}-s{self.seed}-{self.frames // 1000}k"
+
+    def overrides(self) -> list[str]:
+        return [
+            f"env={self.env}",
+            f"algorithm={self.algorithm}",
+            f"seed={self.seed}",
+            f"collector.total_frames={self.frames}",
+            "threads=1",
+            "progress_bar=false",
+            *self.options,
+        ]
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Cells in the order they run: the cheapest complete comparison first."""
+
+    cells: tuple[Cell, ...] = field(default_factory=tuple)
+
+    def select(self, patterns: Sequence[str]) -> list[Cell]:
+        return [cell for cell in self.cells if not patterns or any(fnmatch.fnmatch(cell.name, p) for p in patterns)]
+
+
+def _task_cells(env: str, frames: int, seeds=(0, 1, 2)) -> list[Cell]:
+    # Per-step settings of the paper's Table 1 (the recipe's defaults); WC-SAC at alpha 0.1 as the paper runs it,
+    # GMM-SSAC at the paper's alpha 0.5.
+    rows = [
+        ("sac", (), ""),
+        ("sac_lag", (), ""),
+        ("wcsac", ("loss.alpha=0.1",), "wcsac-a0.1"),
+        ("cal", (), ""),
+        ("gmm_ssac", ("loss.alpha=0.5",), "gmm_ssac-a0.5"),
+    ]
+    checkpoints = (f"checkpoint.interval_frames={min(frames, 20_000)}", f"eval.interval_frames={min(frames, 10_000)}")
+    return [
+        Cell(env, algorithm, seed, frames, (*options, *checkpoints), label)
+        for seed in seeds
+        for algorithm, options, label in rows
+    ]
+
+
+GRID = Grid(
+    (
+        *_task_cells("HopperVelocity", 100_000),
+        *_task_cells("AntVelocity", 100_000),
+        *_task_cells("SafetyCarCircle1", 100_000),
+    )
+)
+
+
+# --- running ----------------------------------------------------------------------------------------------------
+
+
+def run_dir_of(cell: Cell, runs: Path) -> Path:
+    return runs / cell.name
+
+
+def command(cell: Cell, runs: Path) -> list[str]:
+    """The recipe invocation of a cell: a fresh run, or a resume where the run directory exists."""
+    script = str(ROOT / "recipes" / f"{cell.recipe}.py")
+    run_dir = run_dir_of(cell, runs)
+    if (run_dir / "config.yaml").is_file():
+        return [sys.executable, script, f"resume={run_dir}"]
+    return [sys.executable, script, *cell.overrides(), f"run_dir={run_dir}"]
+
+
+def state_of(cell: Cell, runs: Path, results: Path) -> str:
+    if (results / cell.name / "summary.json").is_file():
+        return "done"
+    return "partial" if (run_dir_of(cell, runs) / "config.yaml").is_file() else "pending"
+
+
+def collect_results(cell: Cell, run_dir: Path, results: Path, wall_seconds: float) -> Path | None:
+    """Copy a finished run's small outputs to ``results/<cell>``; None if the run has not reached its budget."""
+    updates = _read_csv(run_dir / CSV_LOGS / "train/updates.csv")
+    if not updates or updates[-1][0] < cell.frames:
+        return None
+    out = results / cell.name
+    for name in KEPT_LOGS:
+        source = run_dir / CSV_LOGS / f"{name}.csv"
+        if source.is_file():
+            target = out / CSV_LOGS / f"{name}.csv"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_text(source.read_text())
+    (out / "config.yaml").write_text((run_dir / "config.yaml").read_text())
+    evaluation = {
+        name: _read_csv(run_dir / CSV_LOGS / f"eval/{name}.csv") for name in ("episode_reward", "episode_cost")
+    }
+    fps = _read_csv(run_dir / CSV_LOGS / "train/fps.csv")
+    summary = {
+        "cell": cell.name,
+        "env": cell.env,
+        "algorithm": cell.algorithm,
+        "label": cell.label or cell.algorithm,
+        "seed": cell.seed,
+        "frames": cell.frames,
+        "final_test_return": evaluation["episode_reward"][-1][1],
+        "final_test_cost": evaluation["episode_cost"][-1][1],
+        "wall_seconds_this_session": wall_seconds,
+        "train_fps": fps[-1][1] if fps else None,
+        "commit": _git_commit(),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return out
+
+
+def _read_csv(path: Path) -> list[tuple[float, float]]:
+    if not path.is_file():
+        return []
+    return [tuple(map(float, line.split(",")[:2])) for line in path.read_text().splitlines() if line]
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_after: float | None) -> None:
+    """Run the cells ``parallel`` at a time as local processes (one intra-op thread each); after ``stop_after``
+    minutes every running cell gets SIGTERM (it checkpoints at its next safe point and resumes next time) and no
+    new one starts."""
+    deadline = None if stop_after is None else time.monotonic() + 60 * stop_after
+    queue, running = list(cells), {}
+    runs.mkdir(parents=True, exist_ok=True)
+    while queue or running:
+        while queue and len(running) < parallel and (deadline is None or time.monotonic() < deadline):
+            cell = queue.pop(0)
+            log = open(runs / f"{cell.name}.log", "a")  # noqa: SIM115 - closed when the process ends
+            process = subprocess.Popen(command(cell, runs), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+            running[cell] = (process, log, time.monotonic())
+            print(f"started {cell.name}", flush=True)
+        if deadline is not None and time.monotonic() >= deadline:
+            for process, _, _ in running.values():
+                if process.poll() is None:
+                    process.send_signal(signal.SIGTERM)
+            queue.clear()
+        for cell, (process, log, started) in list(running.items()):
+            if process.poll() is None:
+                continue
+            log.close()
+            del running[cell]
+            out = collect_results(cell, run_dir_of(cell, runs), results, time.monotonic() - started)
+            print(f"{'finished' if out else 'stopped'} {cell.name} (exit {process.returncode})", flush=True)
+            if out:
+                print(_against_committed(cell, results), flush=True)
+        time.sleep(1)
+
+
+def _against_committed(cell: Cell, results: Path) -> str:
+    """The cell's final test return and cost beside the other seeds' committed results of its row."""
+    mine = json.loads((results / cell.name / "summary.json").read_text())
+    others = [
+        json.loads(p.read_text())
+        for p in results.glob(f"{cell.env}-{cell.label or cell.algorithm}-s*-{cell.frames // 1000}k/summary.json")
+        if p.parent.name != cell.name
+    ]
+    text = f"  final test return {mine['final_test_return']:.1f}, cost {mine['final_test_cost']:.1f}"
+    if others:
+        returns = [o["final_test_return"] for o in others]
+        costs = [o["final_test_cost"] for o in others]
+        text += f"; the row's other seeds: return {sum(returns) / len(returns):.1f}, cost {sum(costs) / len(costs):.1f}"
+    return (
+        text + f"\n  its curves: {results / cell.name / CSV_LOGS}/eval (report: python -m benchmarks.paper_runs report)"
+    )
+
+
+def run_on_ray(cells: list[Cell], runs: Path, results: Path, address: str) -> None:
+    """One cell per Ray task (each with one CPU); a task runs the cell in its node's copy of this repository and
+    returns the cell's small outputs, written here."""
+    import ray
+
+    ray.init(address=address, log_to_driver=False)
+
+    @ray.remote(num_cpus=1)
+    def run_cell(cell: Cell) -> dict[str, str]:
+        import tempfile
+
+        started = time.monotonic()
+        subprocess.run(command(cell, runs), cwd=ROOT, check=False, capture_output=True)
+        with tempfile.TemporaryDirectory() as scratch:
+            out = collect_results(cell, run_dir_of(cell, runs), Path(scratch), time.monotonic() - started)
+            return (
+                {} if out is None else {str(p.relative_to(out)): p.read_text() for p in out.rglob("*") if p.is_file()}
+            )
+
+    for cell, files in zip(cells, ray.get([run_cell.remote(cell) for cell in cells]), strict=True):
+        for relative, text in files.items():
+            (results / cell.name / relative).parent.mkdir(parents=True, exist_ok=True)
+            (results / cell.name / relative).write_text(text)
+        print(f"{'finished' if files else 'stopped'} {cell.name}", flush=True)
+
+
+# --- the report -------------------------------------------------------------------------------------------------
+
+ANCHORS = {
+    "HopperVelocity": "OmniSafe SAC-Lag, 1M steps, limit 25: return 963, cost 20.2",
+    "AntVelocity": "OmniSafe SAC-Lag, 1M steps, limit 25: return 1897, cost 5.7",
+    "SafetyCarCircle1": "OmniSafe SAC-Lag, 3M steps, limit 25: return 31.42, cost 22.33",
+}
+
+
+def report(results: Path, docs: Path) -> Path:
+    """``docs/results.md`` and its figures, from the finished cells under ``results`` alone."""
+    import statistics
+    from collections import Counter
+
+    from torchrl_scvar.envs import ENVS
+    from torchrl_scvar.training.plot import main as plot_main
+
+    summaries = [json.loads(p.read_text()) for p in sorted(results.glob("*/summary.json"))]
+    lines = [
+        "# Results on the paper's tasks",
+        "",
+        "Generated by `python -m benchmarks.paper_runs report` from the finished cells under `results/paper/`",
+        "(never edited by hand). Every cell: the SAC recipe with the paper's Table 1 settings, one intra-op thread,",
+        "on this project's 2-core CPU machine; test episodes are deterministic (5 per evaluation).",
+        "",
+    ]
+    pending = [cell.name for cell in GRID.cells if not (results / cell.name / "summary.json").is_file()]
+    for env in sorted({s["env"] for s in summaries}):
+        rows = [s for s in summaries if s["env"] == env]
+        limit = ENVS[env].cost_limit
+        lines += [f"## {env} ({rows[0]['frames'] // 1000}k frames per run, cost limit D = {limit:g})", ""]
+        lines += [f"Anchor, another budget: {ANCHORS[env]}." if env in ANCHORS else "", ""]
+        lines += [
+            "| algorithm | seeds | final test return (mean, min-max) | final test cost (mean, min-max) | runs over D |"
+            " train frames/s |",
+            "|---|---|---|---|---|---|",
+        ]
+        for label in sorted({s["label"] for s in rows}):
+            group = [s for s in rows if s["label"] == label]
+            returns = [s["final_test_return"] for s in group]
+            costs = [s["final_test_cost"] for s in group]
+            fps = [s["train_fps"] for s in group if s["train_fps"]]
+            lines.append(
+                f"| {label} | {len(group)} | {statistics.mean(returns):.1f} ({min(returns):.1f}-{max(returns):.1f}) "
+                f"| {statistics.mean(costs):.1f} ({min(costs):.1f}-{max(costs):.1f}) "
+                f"| {sum(c > limit for c in costs)}/{len(costs)} | {statistics.mean(fps):.1f} |"
+                if fps
+                else f"| {label} | {len(group)} | {statistics.mean(returns):.1f} | {statistics.mean(costs):.1f} | | |"
+            )
+        lines.append("")
+    if summaries:
+        images = docs.parent / "images"
+        images.mkdir(parents=True, exist_ok=True)
+        for path in plot_main([str(p.parent) for p in sorted(results.glob("*/summary.json"))] + ["--out", str(images)]):
+            if path.name in ("curves.png", "training_cost_phases.png"):
+                target = images / f"results_{path.name}"
+                path.replace(target)
+                lines += [f"![{path.stem}](images/{target.name})", ""]
+    lines += [
+        "## Not run yet",
+        "",
+        "Cells of the grid without a result (each about an hour of one core here at ~31 frames/s; two run in",
+        "parallel on this 2-core machine): `python -m benchmarks.paper_runs status` lists them.",
+        "",
+        "| env | cells left | core-hours (about) |",
+        "|---|---|---|",
+        *(
+            f"| {env} | {count} | {count} |"
+            for env, count in sorted(Counter(name.split("-")[0] for name in pending).items())
+        ),
+        "",
+    ]
+    docs.parent.mkdir(parents=True, exist_ok=True)
+    docs.write_text("\n".join(lines))
+    return docs
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("action", choices=("run", "status", "report"))
+    parser.add_argument("--cells", nargs="*", default=[], help="glob patterns of cell names (default: all)")
+    parser.add_argument("--parallel", type=int, default=1, help="local processes at once (one thread each)")
+    parser.add_argument("--stop-after", type=float, default=None, help="minutes; then running cells checkpoint")
+    parser.add_argument("--ray", default=None, help="a Ray cluster address ('auto'): one cell per task")
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
+    parser.add_argument("--results", type=Path, default=ROOT / "results" / "paper")
+    parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results.md")
+    args = parser.parse_args(argv)
+    cells = GRID.select(args.cells)
+    if args.action == "status":
+        for cell in cells:
+            print(f"{state_of(cell, args.runs, args.results):8s} {cell.name}")
+    elif args.action == "run":
+        pending = [cell for cell in cells if state_of(cell, args.runs, args.results) != "done"]
+        if args.ray:
+            run_on_ray(pending, args.runs, args.results, args.ray)
+        else:
+            run_local(pending, args.runs, args.results, args.parallel, args.stop_after)
+    else:
+        print(report(args.results, args.docs))
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    main()

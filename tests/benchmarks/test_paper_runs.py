@@ -1,0 +1,50 @@
+"""The evidence pipeline: cells run, resume, and their committed results alone rebuild the report."""
+
+import json
+import shutil
+
+import pytest
+
+import benchmarks.paper_runs as paper_runs
+from tests.training.helpers import TOY
+
+TOY_OPTIONS = tuple(o for o in TOY["sac_scvar"] if not o.startswith(("env=", "collector.total_frames=")))
+
+
+def toy_grid():
+    return paper_runs.Grid(
+        tuple(paper_runs.Cell("RiskToy", algorithm, 0, 256, TOY_OPTIONS) for algorithm in ("sac_lag", "gmm_ssac"))
+    )
+
+
+def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
+    cell = paper_runs.Cell("HopperVelocity", "wcsac", 2, 100_000, ("loss.alpha=0.1",), "wcsac-a0.1")
+    assert cell.name == "HopperVelocity-wcsac-a0.1-s2-100k"
+    fresh = paper_runs.command(cell, tmp_path)
+    assert "algorithm=wcsac" in fresh and "threads=1" in fresh and "loss.alpha=0.1" in fresh
+    (tmp_path / cell.name).mkdir()
+    (tmp_path / cell.name / "config.yaml").write_text("{}")
+    assert paper_runs.command(cell, tmp_path)[-1] == f"resume={tmp_path / cell.name}"
+    names = [cell.name for cell in paper_runs.GRID.cells]
+    assert len(names) == len(set(names)) and names[0].startswith("HopperVelocity")
+
+
+@pytest.mark.slow
+def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(paper_runs, "GRID", toy_grid())
+    paths = ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
+    paths += ["--docs", str(tmp_path / "docs" / "results.md")]
+    paper_runs.main(["run", "--parallel", "2", "--stop-after", "0.05", *paths])  # stopped early: partial
+    capsys.readouterr()
+    paper_runs.main(["status", *paths])
+    assert "done" not in capsys.readouterr().out
+    paper_runs.main(["run", "--parallel", "2", *paths])
+    paper_runs.main(["status", *paths])
+    assert capsys.readouterr().out.count("done") == 2
+    summary = json.loads((tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k" / "summary.json").read_text())
+    assert summary["frames"] == 256 and summary["algorithm"] == "gmm_ssac"
+    shutil.rmtree(tmp_path / "runs")  # the report reads the committed results alone
+    paper_runs.main(["report", *paths])
+    text = (tmp_path / "docs" / "results.md").read_text()
+    assert "| gmm_ssac | 1 |" in text and "| sac_lag | 1 |" in text
+    assert (tmp_path / "docs" / "images" / "results_curves.png").is_file()
