@@ -29,6 +29,7 @@ loss:
   weight_floor: 0.0        # SCVaR leaves out components lighter than this (docs/paper_errata.md §4; 0 = the paper)
   loc_range: null          # [low, high] the GMM head spreads its initial locations over; null: [0, the env's largest discounted cost return]
   augmented_scale: null    # WC-SAC's damp_scale / CAL's c; null: the preset's (10 for wcsac, cal, gmm_cal; 0 otherwise)
+  nonnegative_coefficient: null  # clamp the actor's risk coefficient at 0; null: the preset's (CAL yes, WC-SAC no: official)
 
 collector:
   kind: single             # single, multi_sync, multi_async, distributed, ray

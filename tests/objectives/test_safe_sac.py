@@ -265,3 +265,27 @@ def test_a_batch_of_another_size_gets_a_clear_error():
     batch["observation"] = torch.randn(32, OBSERVATION_DIM + 3)
     with pytest.raises(ValueError, match="built for inputs of 7 features"):
         loss(batch)
+
+
+def test_wcsac_coefficient_is_faithful_by_default_and_clamped_on_request():
+    batch = make_batch()
+    slack = 1e6  # a constraint far from binding: WC-SAC's kappa - 10 mean(d - CVaR) is very negative
+    faithful = make_loss("wcsac", threshold=slack)
+    assert faithful.constraint.actor_coefficient(faithful.risk_of(batch)).item() < -1000
+    clamped = make_loss("wcsac", threshold=slack, nonnegative_coefficient=True)
+    assert clamped.constraint.actor_coefficient(clamped.risk_of(batch)).item() == 0.0
+
+
+def test_dead_components_are_counted_with_their_cvar_and_the_share_of_the_scvar_argmax():
+    loss = make_loss("gmm_ssac")
+    # Two pairs: the first has a dead component (weight 1e-4) at 5 that SCVaR picks; the second has none.
+    loc = torch.tensor([[0.0, 1.0, 2.0, 5.0], [0.0, 1.0, 2.0, 3.0]])
+    scale = torch.full((2, 4), 0.1)
+    weight = torch.tensor([[0.4, 0.3, 0.2999, 0.0001], [0.25, 0.25, 0.25, 0.25]])
+    risk = loss.constraint.risk(loc, scale, weight)
+    out = loss.constraint.diagnostics((loc, scale, weight), risk)
+    assert out["dead_components"].item() == 0.5
+    assert out["dead_cvar_max"].item() == pytest.approx(5.0 + 0.1 * gaussian_cvar_factor(0.5).item())
+    assert out["risk_argmax_dead"].item() == 0.5
+    alive = loss.constraint.diagnostics((loc[1:], scale[1:], weight[1:]), risk[1:])
+    assert alive["dead_components"].item() == 0 and alive["dead_cvar_max"].item() == 0

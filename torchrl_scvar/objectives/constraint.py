@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import torch
@@ -29,7 +30,11 @@ from torchrl_scvar.objectives.cost_critics import CostCritic, GMMCostCritic
 from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
 from torchrl_scvar.risk import RiskMeasure, gaussian_cvar
 
-__all__ = ["ConstrainedLoss", "ConstraintHost", "CostConstraint", "constrained", "discounted_threshold"]
+__all__ = ["ConstrainedLoss", "ConstraintHost", "CostConstraint", "DEAD_WEIGHT", "constrained", "discounted_threshold"]
+
+# A mixture component lighter than this counts as dead in the diagnostics: EM gives it (almost) no responsibility,
+# so it no longer moves, while SCVaR, blind to weights, still sees it (docs/paper_errata.md §4).
+DEAD_WEIGHT = 0.01
 
 
 def discounted_threshold(cost_limit: float, gamma: float, horizon: int) -> float:
@@ -107,7 +112,8 @@ class CostConstraint(nn.Module):
         """The entries :meth:`ConstraintHost.constraint_terms` writes."""
         keys = ["loss_cost_critic", "loss_lagrange", "risk", "kappa"]
         if isinstance(self.cost_critic, GMMCostCritic):
-            keys += ["cost_weight_mean", "risk_component_histogram"]
+            keys += ["cost_weight_mean", "risk_component_histogram", "dead_components", "dead_cvar_max"]
+            keys += ["risk_argmax_dead"]
         return keys + (["risk_level"] if self.adaptive_risk_level else [])
 
     def actor_coefficient(self, risk_data: Tensor) -> Tensor:
@@ -119,16 +125,28 @@ class CostConstraint(nn.Module):
     def diagnostics(
         self, mixture: tuple[Tensor, Tensor, Tensor], risk: Tensor, risk_level: Tensor | None = None
     ) -> dict[str, Tensor]:
-        """What to log, from the batch's mixture and risk: mean risk, kappa, and for GMM critics the mean weights
-        and the histogram of the component with the largest CVaR (SCVaR's arg-max)."""
+        """What to log, from the batch's mixture and risk: mean risk, kappa, and for GMM critics the mean weights,
+        the histogram of the component with the largest CVaR (SCVaR's arg-max), the mean number of dead components
+        (weight below :data:`DEAD_WEIGHT`) per state-action pair, the largest CVaR among them (0 if none) and the
+        fraction of pairs whose SCVaR arg-max is a dead component."""
         out = {"risk": risk.detach().mean(), "kappa": self.lagrange().detach()}
         if isinstance(self.cost_critic, GMMCostCritic):
             with torch.no_grad():
                 loc, scale, weight = mixture
-                level = risk_level.unsqueeze(-1) if risk_level is not None else getattr(self.risk, "alpha", None) or 1.0
-                worst = gaussian_cvar(loc, scale, level).argmax(-1).flatten()
+                # A per-sample level [*batch] or [*batch, 1] broadcasts over the components [*batch, K].
+                level = getattr(self.risk, "alpha", None) or 1.0
+                if risk_level is not None:
+                    level = risk_level if risk_level.shape == (*loc.shape[:-1], 1) else risk_level.unsqueeze(-1)
+                cvar = gaussian_cvar(loc, scale, level)
+                worst = cvar.argmax(-1, keepdim=True)
+                dead = weight < DEAD_WEIGHT
                 out["cost_weight_mean"] = weight.reshape(-1, weight.shape[-1]).mean(0)
-                out["risk_component_histogram"] = torch.bincount(worst, minlength=loc.shape[-1]).float() / worst.numel()
+                counts = torch.bincount(worst.flatten(), minlength=loc.shape[-1])
+                out["risk_component_histogram"] = counts.float() / worst.numel()
+                out["dead_components"] = dead.float().sum(-1).mean()
+                dead_cvar = torch.where(dead, cvar, torch.full_like(cvar, -math.inf)).amax()
+                out["dead_cvar_max"] = torch.where(dead_cvar.isfinite(), dead_cvar, torch.zeros_like(dead_cvar))
+                out["risk_argmax_dead"] = dead.gather(-1, worst).float().mean()
         if risk_level is not None:
             out["risk_level"] = risk_level.detach().mean()
         return out

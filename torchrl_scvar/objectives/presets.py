@@ -194,6 +194,9 @@ class ConstraintOptions:
         weight_floor: SCVaR leaves out components lighter than this (0: the paper).
         mc_samples: samples of the Monte-Carlo CVaR.
         augmented_scale: WC-SAC's damp_scale, CAL's c; None: the preset's.
+        nonnegative_coefficient: clamp the actor's risk coefficient at 0; None: the preset's (CAL's official code
+            clamps; WC-SAC's does not, so with a slack constraint its ``kappa - damp`` turns negative and the actor
+            seeks risk: -5.5 and -35.7 measured on the two toys; ``True`` is our fix, not the official code).
         lagrange_init, fixed_lagrange: kappa at the start, and whether it stays there.
     """
 
@@ -213,6 +216,7 @@ class ConstraintOptions:
     weight_floor: float = 0.0
     mc_samples: int = 5000
     augmented_scale: float | None = None
+    nonnegative_coefficient: bool | None = None
     lagrange_init: float = math.log(2.0)
     fixed_lagrange: bool = False
 
@@ -291,7 +295,9 @@ def make_constraint(
         lagrange=LagrangeMultiplier(options.lagrange_init, spec.lagrange, fixed=options.fixed_lagrange),
         gamma=gamma,
         augmented_scale=spec.augmented_scale if options.augmented_scale is None else options.augmented_scale,
-        nonnegative_coefficient=spec.nonnegative_coefficient,
+        nonnegative_coefficient=(
+            spec.nonnegative_coefficient if options.nonnegative_coefficient is None else options.nonnegative_coefficient
+        ),
         adaptive_risk_level=spec.adaptive_risk_level,
     )
 

@@ -215,6 +215,7 @@ def resolve_settings(config: Mapping) -> Settings:
         num_samples=loss["num_samples"],
         weight_floor=loss["weight_floor"],
         augmented_scale=loss["augmented_scale"],
+        nonnegative_coefficient=loss["nonnegative_coefficient"],
         loc_range=tuple(loss["loc_range"] or (0.0, info.max_cost_return(gamma))),
     )
     algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
