@@ -22,7 +22,11 @@ CASES = [
     ("wcsac", {}),
     ("cal", {}),
     *[("gmm_ssac", {"num_components": k}) for k in (2, 4, 8)],
+    ("gmm_ssac", {"dual": "statewise"}),
 ]
+
+
+LABELS = {"num_components": "K"}
 
 
 def linear_macs(module: torch.nn.Module) -> int:
@@ -62,7 +66,9 @@ def main() -> None:
     tuned = not args.default_allocator and configure_cpu_allocator()
     print(f"# {describe_machine(device)}; glibc allocator tuned: {tuned}")
     updates = {
-        f"{name}{' K=' + str(kw['num_components']) if kw else ''}": make_sac_update(name, device, args.batch, **kw)
+        name + "".join(f" {LABELS.get(key, key)}={value}" for key, value in kw.items()): make_sac_update(
+            name, device, args.batch, **kw
+        )
         for name, kw in CASES
     }
     paired_ratios(updates, "sac_lag", device, args.rounds)

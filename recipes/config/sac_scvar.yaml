@@ -9,6 +9,9 @@ buffer_device: cpu
 
 loss:
   entropy_init: 1.0
+  dual: batch              # batch (Eq. 22, the paper), statewise (kappa(s) per state, on the policy's actions) or initial (kappa on the initial states' risk)
+  dual_cap: 100.0          # statewise: the largest kappa(s)
+  dual_warmup: 128         # statewise: updates without a dual step
 
 collector:
   init_random_frames: 5000 # warm-up frames with uniform random actions (no updates)

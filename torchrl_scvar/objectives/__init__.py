@@ -1,6 +1,7 @@
 """TorchRL loss modules: the risk constraint, safe SAC and PPO, any TorchRL loss constrained, and the presets."""
 
 from torchrl_scvar.objectives.constraint import (
+    DUALS,
     ConstrainedLoss,
     ConstraintHost,
     CostConstraint,
@@ -15,7 +16,7 @@ from torchrl_scvar.objectives.cost_critics import (
     GMMCostCritic,
     ScalarCostCritic,
 )
-from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
+from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, StatewiseLagrange
 from torchrl_scvar.objectives.presets import (
     ALGORITHMS,
     PPO_ALGORITHMS,
@@ -37,6 +38,7 @@ __all__ = [
     "ConstraintOptions",
     "CostConstraint",
     "CostCritic",
+    "DUALS",
     "DUAL_SIGNALS",
     "EnsembleCostCritic",
     "GMMCostCritic",
@@ -46,6 +48,7 @@ __all__ = [
     "REGRESSIONS",
     "SafePPOLoss",
     "SafeSACLoss",
+    "StatewiseLagrange",
     "ScalarCostCritic",
     "constrained",
     "discounted_threshold",

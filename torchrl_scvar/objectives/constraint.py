@@ -25,12 +25,28 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import _vmap_func
 
-from torchrl_scvar._validation import check_batch_entry, check_positive_int, check_probability, validation
+from torchrl_scvar._validation import (
+    check_batch_entry,
+    check_choice,
+    check_positive_int,
+    check_probability,
+    validation,
+)
 from torchrl_scvar.objectives.cost_critics import CostCritic, GMMCostCritic
-from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
+from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, StatewiseLagrange
 from torchrl_scvar.risk import RiskMeasure, gaussian_cvar
 
-__all__ = ["ConstrainedLoss", "ConstraintHost", "CostConstraint", "DEAD_WEIGHT", "constrained", "discounted_threshold"]
+__all__ = [
+    "DEAD_WEIGHT",
+    "DUALS",
+    "ConstrainedLoss",
+    "ConstraintHost",
+    "CostConstraint",
+    "constrained",
+    "discounted_threshold",
+]
+
+DUALS = ("batch", "statewise", "initial")
 
 # A mixture component lighter than this counts as dead in the diagnostics: EM gives it (almost) no responsibility,
 # so it no longer moves, while SCVaR, blind to weights, still sees it (docs/paper_errata.md §4).
@@ -67,7 +83,12 @@ class CostConstraint(nn.Module):
         threshold: the per-step threshold d >= 0 (Eq. 19, :func:`discounted_threshold`).
 
     Keyword Args:
-        lagrange: the dual weight (default :class:`LagrangeMultiplier` with its defaults).
+        lagrange: the dual weight (default :class:`LagrangeMultiplier` with its defaults; a
+            :class:`StatewiseLagrange` for ``dual="statewise"``).
+        dual: what the dual weight learns from: ``"batch"`` (Eq. 22, the paper: one kappa on the mean risk of the
+            batch's own actions), ``"statewise"`` (a kappa(s) per state on Risk(s, pi(s)), the current policy's
+            action; Eq. 18's "for all t") or ``"initial"`` (one kappa on Risk(s0, pi(s0)) at the batch's initial
+            states, ``is_init``: the standard CMDP constraint). The augmented term applies to ``"batch"`` only.
         gamma: the cost discount in (0, 1].
         augmented_scale: >= 0, see above.
         nonnegative_coefficient: clamp the actor's coefficient at 0.
@@ -80,7 +101,8 @@ class CostConstraint(nn.Module):
         risk: RiskMeasure,
         threshold: float,
         *,
-        lagrange: LagrangeMultiplier | None = None,
+        lagrange: LagrangeMultiplier | StatewiseLagrange | None = None,
+        dual: str = "batch",
         gamma: float = 0.99,
         augmented_scale: float = 0.0,
         nonnegative_coefficient: bool = False,
@@ -102,7 +124,13 @@ class CostConstraint(nn.Module):
             )
         self.cost_critic = cost_critic
         self.risk = risk
+        check_choice(dual, "dual", DUALS)
         self.lagrange = lagrange if lagrange is not None else LagrangeMultiplier()
+        if (dual == "statewise") != isinstance(self.lagrange, StatewiseLagrange):
+            raise ValueError(
+                f"dual={dual!r} needs a {'StatewiseLagrange' if dual == 'statewise' else 'LagrangeMultiplier'}."
+            )
+        self.dual = dual
         self.threshold, self.gamma = float(threshold), float(gamma)
         self.augmented_scale, self.nonnegative_coefficient = float(augmented_scale), nonnegative_coefficient
         self.adaptive_risk_level = adaptive_risk_level
@@ -110,26 +138,49 @@ class CostConstraint(nn.Module):
     @property
     def out_keys(self) -> list[str]:
         """The entries :meth:`ConstraintHost.constraint_terms` writes."""
-        keys = ["loss_cost_critic", "loss_lagrange", "risk", "kappa"]
+        keys = ["loss_cost_critic", "loss_lagrange", "risk", "kappa"] + (
+            ["kappa_max"] if self.dual == "statewise" else []
+        )
         if isinstance(self.cost_critic, GMMCostCritic):
             keys += ["cost_weight_mean", "risk_component_histogram", "dead_components", "dead_cvar_max"]
             keys += ["risk_argmax_dead"]
         return keys + (["risk_level"] if self.adaptive_risk_level else [])
 
-    def actor_coefficient(self, risk_data: Tensor) -> Tensor:
-        """The detached weight of ``Risk(s, pi(s))`` in the actor's loss (see the class docstring)."""
+    def kappa(self, observation: Tensor | None = None) -> Tensor:
+        """The dual weight: a scalar, or kappa(s) ``[*batch]`` at ``observation`` for ``dual="statewise"``."""
+        return self.lagrange(observation) if self.dual == "statewise" else self.lagrange()
+
+    def actor_coefficient(self, risk_data: Tensor, observation: Tensor | None = None) -> Tensor:
+        """The detached weight of ``Risk(s, pi(s))`` in the actor's loss (see the class docstring): a scalar, or one
+        per state ``[*batch]`` for ``dual="statewise"``."""
         with torch.no_grad():
-            coefficient = self.lagrange() + self.augmented_scale * (risk_data.mean() - self.threshold)
+            coefficient = self.kappa(observation)
+            if self.dual == "batch":
+                coefficient = coefficient + self.augmented_scale * (risk_data.mean() - self.threshold)
             return coefficient.clamp_min(0) if self.nonnegative_coefficient else coefficient
 
+    def dual_loss(self, risk: Tensor, threshold: float, observation: Tensor | None = None) -> Tensor:
+        """The dual weight's loss on ``risk`` (possibly empty: then 0, no gradient to the weight)."""
+        if self.dual == "statewise":
+            return self.lagrange.loss(risk, threshold, observation)
+        return self.lagrange.loss(risk, threshold) if risk.numel() else self.lagrange() * 0.0
+
     def diagnostics(
-        self, mixture: tuple[Tensor, Tensor, Tensor], risk: Tensor, risk_level: Tensor | None = None
+        self,
+        mixture: tuple[Tensor, Tensor, Tensor],
+        risk: Tensor,
+        risk_level: Tensor | None = None,
+        kappa: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """What to log, from the batch's mixture and risk: mean risk, kappa, and for GMM critics the mean weights,
         the histogram of the component with the largest CVaR (SCVaR's arg-max), the mean number of dead components
         (weight below :data:`DEAD_WEIGHT`) per state-action pair, the largest CVaR among them (0 if none) and the
-        fraction of pairs whose SCVaR arg-max is a dead component."""
-        out = {"risk": risk.detach().mean(), "kappa": self.lagrange().detach()}
+        fraction of pairs whose SCVaR arg-max is a dead component. ``kappa``: the dual weight used (kappa(s) of the
+        batch's states for ``dual="statewise"``: its mean and its largest are logged)."""
+        kappa = self.kappa() if kappa is None else kappa
+        out = {"risk": risk.detach().mean(), "kappa": kappa.detach().mean()}
+        if self.dual == "statewise":
+            out["kappa_max"] = kappa.detach().max()
         if isinstance(self.cost_critic, GMMCostCritic):
             with torch.no_grad():
                 loc, scale, weight = mixture
@@ -218,6 +269,22 @@ class ConstraintHost:
     def _constraint_out_keys(self) -> list[str]:
         return self.constraint.out_keys
 
+    def _dual_observation(self, tensordict: TensorDictBase) -> Tensor | None:
+        """The states kappa(s) is read at (``dual="statewise"``), else None."""
+        return tensordict.get(self.tensor_keys.observation) if self.constraint.dual == "statewise" else None
+
+    def _dual_inputs(self, tensordict: TensorDictBase, risk_policy: Tensor) -> dict[str, Tensor | None]:
+        """What the dual weight learns from, by ``constraint.dual``: the batch's own actions (``"batch"``, the
+        default of :meth:`constraint_terms`), the policy's actions state by state (``"statewise"``) or at the
+        initial states only (``"initial"``, ``is_init``)."""
+        dual = self.constraint.dual
+        if dual == "batch":
+            return {}
+        if dual == "statewise":
+            return {"dual_risk": risk_policy.detach(), "observation": self._dual_observation(tensordict)}
+        first = tensordict.get(self.tensor_keys.is_init).reshape(risk_policy.shape)
+        return {"dual_risk": risk_policy.detach()[first]}
+
     # --- the cost critic -----------------------------------------------------------------------------------------
 
     def _cost_critic_output(self, tensordict: TensorDictBase, params: TensorDictBase) -> TensorDictBase:
@@ -300,17 +367,18 @@ class ConstraintHost:
         *,
         dual_risk: Tensor | None = None,
         dual_threshold: float | None = None,
+        observation: Tensor | None = None,
         risk_level: Tensor | None = None,
         weights: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """``loss_cost_critic`` (the kind's regression of ``prediction`` on ``target``), ``loss_lagrange`` (Eq. 22:
         ``kappa * mean(d - risk)`` on ``dual_risk``, by default ``risk_data``, the risk at the batch's own actions;
-        0 with no gradient to kappa when ``dual_risk`` is empty) and the diagnostics."""
+        0 with no gradient to kappa when ``dual_risk`` is empty; for ``dual="statewise"`` kappa(s) at
+        ``observation``, the states of ``dual_risk``) and the diagnostics."""
         constraint = self.constraint
         dual_risk = risk_data if dual_risk is None else dual_risk
         threshold = constraint.threshold if dual_threshold is None else dual_threshold
-        lagrange = constraint.lagrange
-        loss_lagrange = lagrange.loss(dual_risk, threshold) if dual_risk.numel() else lagrange() * 0.0
+        loss_lagrange = constraint.dual_loss(dual_risk, threshold, observation)
         loss_cost_critic = self._reduce_loss(
             self.cost_critic_loss(tensordict, prediction, target), tensordict=tensordict, weights=weights
         )
@@ -318,7 +386,9 @@ class ConstraintHost:
         return {
             "loss_cost_critic": loss_cost_critic,
             "loss_lagrange": loss_lagrange,
-            **constraint.diagnostics(mixture, risk_data, risk_level),
+            **constraint.diagnostics(
+                mixture, risk_data, risk_level, None if observation is None else constraint.kappa(observation)
+            ),
         }
 
 
@@ -354,10 +424,13 @@ class ConstrainedLoss(ConstraintHost):
 
     @dataclass
     class _ConstraintKeys:
-        """Keys the constraint reads, on top of the base loss's: ``cost`` (under ``"next"``) and ``risk_level``."""
+        """Keys the constraint reads, on top of the base loss's: ``cost`` (under ``"next"``), ``risk_level``, and
+        ``observation`` and ``is_init`` for the state-wise and initial-state duals."""
 
         cost: NestedKey = "cost"
         risk_level: NestedKey = "risk_level"
+        observation: NestedKey = "observation"
+        is_init: NestedKey = "is_init"
 
     def __init__(
         self,
@@ -407,12 +480,17 @@ class ConstrainedLoss(ConstraintHost):
             risk_data = self.constraint.risk(*self.constraint.cost_critic.mixture(prediction.detach()))
         policy_input = tensordict.select(*self.cost_critic_network.in_keys, strict=False).copy()
         policy_input.set(action_key, self._act(tensordict))
-        coefficient = self.constraint.actor_coefficient(risk_data)
-        out.set("loss_actor", out.get("loss_actor") + coefficient * self.risk_of(policy_input).mean())
+        coefficient = self.constraint.actor_coefficient(risk_data, self._dual_observation(tensordict))
+        risk_policy = self.risk_of(policy_input)
+        out.set("loss_actor", out.get("loss_actor") + (coefficient * risk_policy).mean())
         terms = self.constraint_terms(
-            critic_batch, prediction, self.cost_critic_target(critic_batch, prediction), risk_data
+            critic_batch,
+            prediction,
+            self.cost_critic_target(critic_batch, prediction),
+            risk_data,
+            **self._dual_inputs(tensordict, risk_policy),
         )
-        return out.update({**terms, "actor_coefficient": coefficient})
+        return out.update({**terms, "actor_coefficient": coefficient.mean()})
 
 
 @functools.cache

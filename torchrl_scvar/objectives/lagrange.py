@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from torchrl_scvar._validation import check_choice
 
-__all__ = ["LagrangeMultiplier"]
+__all__ = ["LagrangeMultiplier", "StatewiseLagrange"]
 
 PARAMETERIZATIONS = ("softplus", "exp")
 
@@ -60,3 +60,60 @@ class LagrangeMultiplier(nn.Module):
 
     def extra_repr(self) -> str:
         return f"parameterization={self.parameterization!r}, fixed={self.fixed}"
+
+
+class StatewiseLagrange(nn.Module):
+    """A dual weight per state, ``kappa(s) >= 0`` from a small network, learned by gradient descent on
+    ``kappa(s) * (d - Risk(s, pi(s)))`` state by state (the "for all t" of Eq. 18; Feasible Actor-Critic, Ma et
+    al. 2021), instead of one weight on the batch's mean risk (Eq. 22).
+
+    ``kappa(s) = min(softplus(f(s)), cap)`` in value, while its gradient is always softplus's: a capped state's
+    multiplier still comes back down when its constraint turns slack. No dual step is taken during the first
+    ``warmup`` calls of :meth:`loss` (the critic's broad initial components would drive every state to the cap).
+
+    Args:
+        observation_dim: the observation's size.
+        hidden: the network's hidden sizes.
+        initial_value: kappa(s) at the start for every s, > 0 (the output layer starts at zero weights).
+        cap: the largest kappa(s).
+        warmup: calls of :meth:`loss` without a dual step.
+    """
+
+    def __init__(
+        self,
+        observation_dim: int,
+        hidden: tuple[int, ...] = (64, 64),
+        *,
+        initial_value: float = math.log(2.0),
+        cap: float = 100.0,
+        warmup: int = 128,
+    ) -> None:
+        super().__init__()
+        if not initial_value > 0 or not cap > initial_value:
+            raise ValueError(f"need 0 < initial_value < cap; got initial_value={initial_value}, cap={cap}.")
+        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+            raise ValueError(f"warmup must be an integer >= 0; got {warmup!r}.")
+        from torchrl.modules import MLP
+
+        self.network = MLP(in_features=observation_dim, out_features=1, num_cells=list(hidden))
+        last = self.network[-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.fill_(initial_value + math.log(-math.expm1(-initial_value)))
+        self.cap, self.warmup = float(cap), warmup
+        self.register_buffer("steps", torch.zeros((), dtype=torch.long))
+
+    def forward(self, observation: Tensor) -> Tensor:
+        """kappa(s) ``[*batch]`` for observations ``[*batch, observation_dim]``."""
+        value = nn.functional.softplus(self.network(observation)).squeeze(-1)
+        return value - (value - self.cap).clamp_min(0).detach()
+
+    def loss(self, risk: Tensor, threshold: float, observation: Tensor) -> Tensor:
+        """``mean_s kappa(s) (d - Risk(s))``, the risk detached; zero (with no gradient step) during the warm-up."""
+        if self.training:
+            self.steps += 1
+        active = (self.steps > self.warmup).to(risk.dtype)
+        return active * (self(observation) * (threshold - risk.detach())).mean()
+
+    def extra_repr(self) -> str:
+        return f"cap={self.cap}, warmup={self.warmup}"

@@ -34,7 +34,7 @@ from torchrl.objectives.utils import ValueEstimators
 from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
 from torchrl_scvar.mixture import DEFAULT_MIN_SCALE
 from torchrl_scvar.modules import make_cost_critic
-from torchrl_scvar.objectives.constraint import CostConstraint
+from torchrl_scvar.objectives.constraint import DUALS, CostConstraint
 from torchrl_scvar.objectives.cost_critics import (
     REGRESSIONS,
     EnsembleCostCritic,
@@ -42,7 +42,7 @@ from torchrl_scvar.objectives.cost_critics import (
     GMMCostCritic,
     ScalarCostCritic,
 )
-from torchrl_scvar.objectives.lagrange import LagrangeMultiplier
+from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, StatewiseLagrange
 from torchrl_scvar.objectives.safe_ppo import SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 from torchrl_scvar.risk import (
@@ -198,6 +198,10 @@ class ConstraintOptions:
             clamps; WC-SAC's does not, so with a slack constraint its ``kappa - damp`` turns negative and the actor
             seeks risk: -5.5 and -35.7 measured on the two toys; ``True`` is our fix, not the official code).
         lagrange_init, fixed_lagrange: kappa at the start, and whether it stays there.
+        dual: ``"batch"`` (Eq. 22, the paper), ``"statewise"`` (kappa(s) per state on the policy's actions) or
+            ``"initial"`` (one kappa on the initial states' risk); see :class:`CostConstraint`.
+        dual_cap, dual_warmup, dual_hidden: the state-wise multiplier's cap, warm-up (updates without a dual
+            step) and network (:class:`~torchrl_scvar.objectives.lagrange.StatewiseLagrange`).
     """
 
     alpha: float | None = None
@@ -219,9 +223,16 @@ class ConstraintOptions:
     nonnegative_coefficient: bool | None = None
     lagrange_init: float = math.log(2.0)
     fixed_lagrange: bool = False
+    dual: str = "batch"
+    dual_cap: float = 100.0
+    dual_warmup: int = 128
+    dual_hidden: tuple[int, ...] = (64, 64)
 
     def __post_init__(self) -> None:
         check_choice(self.regression, "regression", REGRESSIONS)
+        check_choice(self.dual, "dual", DUALS)
+        if self.dual == "statewise" and self.fixed_lagrange:
+            raise ValueError("fixed_lagrange is for one kappa; dual='statewise' learns kappa(s).")
         check_positive_int(self.num_components, "num_components")
         check_positive_int(self.ensemble_size, "ensemble_size")
         if not self.max_cost > 0:
@@ -242,10 +253,12 @@ def make_constraint(
     options: ConstraintOptions | None = None,
     cost_critic_network: TensorDictModule | None = None,
     in_keys: Sequence = ("observation", "action"),
+    observation_dim: int | None = None,
 ) -> CostConstraint | None:
     """The :class:`CostConstraint` of a preset (``None`` for ``"sac"``), with a fresh cost critic network over
     ``in_features`` inputs unless ``cost_critic_network`` is given. ``options``: the preset's settings a user
-    changes (default :class:`ConstraintOptions`)."""
+    changes (default :class:`ConstraintOptions`); ``observation_dim``: the state-wise multiplier's input size
+    (needed for ``dual="statewise"``)."""
     spec = check_algorithm(algorithm)
     if not spec.constrained:
         return None
@@ -292,13 +305,28 @@ def make_constraint(
         critic,
         risk,
         threshold,
-        lagrange=LagrangeMultiplier(options.lagrange_init, spec.lagrange, fixed=options.fixed_lagrange),
+        lagrange=_make_lagrange(spec, options, observation_dim),
+        dual=options.dual,
         gamma=gamma,
         augmented_scale=spec.augmented_scale if options.augmented_scale is None else options.augmented_scale,
         nonnegative_coefficient=(
             spec.nonnegative_coefficient if options.nonnegative_coefficient is None else options.nonnegative_coefficient
         ),
         adaptive_risk_level=spec.adaptive_risk_level,
+    )
+
+
+def _make_lagrange(spec: Algorithm, options: ConstraintOptions, observation_dim: int | None):
+    if options.dual != "statewise":
+        return LagrangeMultiplier(options.lagrange_init, spec.lagrange, fixed=options.fixed_lagrange)
+    if observation_dim is None:
+        raise ValueError("dual='statewise' needs observation_dim, the input size of kappa(s).")
+    return StatewiseLagrange(
+        observation_dim,
+        options.dual_hidden,
+        initial_value=options.lagrange_init,
+        cap=options.dual_cap,
+        warmup=options.dual_warmup,
     )
 
 
@@ -326,7 +354,14 @@ def make_safe_sac_loss(
         options: the constraint's settings (:class:`ConstraintOptions`).
         sac_kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments.
     """
-    constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, options=options)
+    constraint = make_constraint(
+        algorithm,
+        observation_dim + action_dim,
+        threshold,
+        gamma=gamma,
+        options=options,
+        observation_dim=observation_dim,
+    )
     loss = SafeSACLoss(actor_network, qvalue_network, constraint, **(sac_kwargs or {}))
     loss.make_value_estimator(gamma=gamma)
     return loss

@@ -70,6 +70,7 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
 
         cost: NestedKey = "cost"
         risk_level: NestedKey = "risk_level"
+        observation: NestedKey = "observation"
         cost_advantage: NestedKey = "cost_advantage"
         cost_target: NestedKey = "cost_target"
         is_init: NestedKey = "is_init"
@@ -94,6 +95,11 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
         super().__init__(actor_network, critic_network, **kwargs)
         self.dual_signal, self.cost_limit, self.gae_lambda = dual_signal, cost_limit, gae_lambda
         self._register_constraint(constraint)
+        if constraint is not None and constraint.dual != "batch":
+            raise ValueError(
+                f"SafePPOLoss's dual is chosen with dual_signal ({DUAL_SIGNALS}); the constraint's dual must be "
+                f"'batch', not {constraint.dual!r}."
+            )
         if constraint is not None and self.tensor_keys.action in self.cost_critic_network.in_keys:
             raise ValueError("SafePPOLoss's cost critic is over states: build it with in_keys=['observation'].")
 

@@ -43,11 +43,14 @@ class SafeSACLoss(ConstraintHost, SACLoss):
 
     @dataclass
     class _AcceptedKeys(SACLoss._AcceptedKeys):
-        """``SACLoss``'s keys, and ``cost`` (the per-step cost, read under ``"next"``) and ``risk_level`` (the
-        adaptive-alpha actor's per-sample tail level)."""
+        """``SACLoss``'s keys, and ``cost`` (the per-step cost, read under ``"next"``), ``risk_level`` (the
+        adaptive-alpha actor's per-sample tail level), and ``observation`` and ``is_init`` (the state-wise and
+        initial-state duals)."""
 
         cost: NestedKey = "cost"
         risk_level: NestedKey = "risk_level"
+        observation: NestedKey = "observation"
+        is_init: NestedKey = "is_init"
 
     default_keys = _AcceptedKeys
 
@@ -105,13 +108,14 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             critic_input.select(*self.qvalue_network.in_keys, strict=False), self._cached_detached_qvalue_params
         )
         min_qvalue = qvalue.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
-        coefficient = constraint.actor_coefficient(risk_data)
+        coefficient = constraint.actor_coefficient(risk_data, self._dual_observation(tensordict))
         risk_policy = self.risk_of(critic_input, risk_level)
         loss_actor = self._alpha * log_prob - (min_qvalue - coefficient * risk_policy)
         loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
         return loss_actor, {
             "log_prob": log_prob.detach(),
             "risk_data": risk_data,
+            "risk_policy": risk_policy.detach(),
             "coefficient": coefficient,
             "risk_level": risk_level,
         }
@@ -162,6 +166,7 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             actor_metadata["risk_data"],
             risk_level=None if risk_level is None else risk_level.detach(),
             weights=weights,
+            **self._dual_inputs(tensordict, actor_metadata["risk_policy"]),
         )
         out = {
             "loss_actor": loss_actor,
@@ -169,7 +174,7 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             "loss_alpha": loss_alpha,
             "alpha": self._alpha,
             "entropy": -actor_metadata["log_prob"].mean(),
-            "actor_coefficient": actor_metadata["coefficient"],
+            "actor_coefficient": actor_metadata["coefficient"].mean(),
             **terms,
         }
         return TensorDict(out, batch_size=[])

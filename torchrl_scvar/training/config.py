@@ -11,6 +11,7 @@ from torchrl_scvar.envs import ENVS, EnvInfo
 from torchrl_scvar.objectives import (
     ALGORITHMS,
     DUAL_SIGNALS,
+    DUALS,
     PPO_ALGORITHMS,
     REGRESSIONS,
     Algorithm,
@@ -95,8 +96,10 @@ RECIPES = {
             "optim.batch_size": Number(1, integer=True),
             "optim.utd_ratio": Number(0, open_low=True),
             "optim.target_update_tau": Number(0, 1, open_low=True),
+            "loss.dual_cap": Number(0, open_low=True),
+            "loss.dual_warmup": Number(0, integer=True),
         },
-        {"replay_buffer.storage": STORAGES},
+        {"replay_buffer.storage": STORAGES, "loss.dual": DUALS},
     ),
     "ppo_scvar": Recipe(
         PPO_ALGORITHMS,
@@ -216,6 +219,7 @@ def resolve_settings(config: Mapping) -> Settings:
         weight_floor=loss["weight_floor"],
         augmented_scale=loss["augmented_scale"],
         nonnegative_coefficient=loss["nonnegative_coefficient"],
+        **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
         loc_range=tuple(loss["loc_range"] or (0.0, info.max_cost_return(gamma))),
     )
     algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]

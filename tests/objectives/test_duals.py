@@ -1,0 +1,79 @@
+"""The dual weight's three modes: Eq. 22 on the batch (the paper), kappa(s) per state, one kappa on initial states."""
+
+import math
+
+import pytest
+import torch
+
+from tests.objectives.helpers import make_batch, make_loss
+from torchrl_scvar.objectives import StatewiseLagrange
+
+
+def test_statewise_kappa_rises_where_the_risk_is_above_d_and_falls_where_it_is_below():
+    lagrange = StatewiseLagrange(2, (16,), warmup=0)
+    observation = torch.tensor([[1.0, 0.0]] * 32 + [[0.0, 1.0]] * 32)
+    risk = torch.tensor([3.0] * 32 + [0.0] * 32)  # d = 1: violated at the first state, slack at the second
+    optimizer = torch.optim.Adam(lagrange.parameters(), lr=0.05)
+    start = lagrange(observation).detach()
+    for _ in range(100):
+        optimizer.zero_grad()
+        lagrange.loss(risk, 1.0, observation).backward()
+        optimizer.step()
+    kappa = lagrange(observation).detach()
+    assert torch.allclose(start, torch.full_like(start, math.log(2.0)))
+    assert kappa[:32].min() > 2 * start[0] and kappa[32:].max() < 0.5 * start[0]
+
+
+def test_the_cap_holds_the_value_but_passes_the_gradient_and_the_warm_up_takes_no_step():
+    lagrange = StatewiseLagrange(1, (4,), cap=1.0, warmup=2)
+    with torch.no_grad():
+        lagrange.network[-1].bias.fill_(5.0)  # softplus(5) ~ 5 > cap
+    observation = torch.ones(3, 1)
+    assert torch.allclose(lagrange(observation), torch.ones(3))
+    for step in range(3):
+        lagrange.zero_grad()
+        lagrange.loss(torch.zeros(3), 1.0, observation).backward()  # slack: kappa should come down
+        grad = lagrange.network[-1].bias.grad.item()
+        assert (grad == 0) if step < 2 else (grad > 0)
+
+
+def test_a_statewise_actor_penalty_weighs_each_state_with_its_own_kappa():
+    loss = make_loss("gmm_ssac", dual="statewise")
+    network = loss.constraint.lagrange.network
+    with torch.no_grad():
+        network[-1].weight.normal_()  # kappa(s) now differs from state to state
+    batch = make_batch()
+    torch.manual_seed(3)
+    _, metadata = loss.actor_loss(batch.clone())
+    kappa = loss.constraint.kappa(batch["observation"]).detach()
+    assert kappa.std() > 0
+    torch.testing.assert_close(metadata["coefficient"], kappa)
+    out = loss(batch)
+    assert {"kappa", "kappa_max"} <= set(out.keys()) == set(loss.out_keys)
+    torch.testing.assert_close(out["kappa"], kappa.mean())
+    loss.zero_grad(set_to_none=True)
+    out["loss_lagrange"].backward()
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in loss.cost_critic_network_params.values(True, True))
+    assert loss.actor_network_params["module", "0", "module", "trunk", "head", "weight"].grad is None
+
+
+@pytest.mark.parametrize("first", [0, 5])
+def test_the_initial_dual_learns_from_the_initial_states_alone(first):
+    loss = make_loss("sac_lag", dual="initial", threshold=0.0)
+    batch = make_batch()
+    batch["is_init"] = torch.zeros(32, 1, dtype=torch.bool)
+    batch["is_init"][:first] = True
+    loss.zero_grad(set_to_none=True)
+    loss(batch)["loss_lagrange"].backward()
+    grad = loss.constraint.lagrange.raw.grad
+    if first == 0:
+        assert grad is None or grad.item() == 0
+    else:
+        assert grad.item() < 0  # d = 0 < risk: kappa must rise
+
+
+def test_ppo_keeps_its_own_dual_signal():
+    from tests.objectives.test_safe_ppo import make_loss as make_ppo_loss
+
+    with pytest.raises(ValueError, match="dual_signal"):
+        make_ppo_loss("gmm_sppo", dual="initial")
