@@ -336,3 +336,20 @@ def test_wasserstein_between_mixtures_closed_forms():
     )
     first = as_tensors([[0.0, 4.0]], [[1.0, 0.3]], [[0.5, 0.5]])
     assert wasserstein1_between(*first, *first).item() == 0.0
+
+
+def test_a_dead_component_is_reseeded_by_splitting_the_heaviest_and_live_mixtures_are_left_alone():
+    from torchrl_scvar import reseed_dead_component
+
+    loc = torch.tensor([[0.0, 1.0, 5.0], [0.0, 1.0, 5.0]])
+    scale = torch.tensor([[0.2, 0.4, 0.1], [0.2, 0.4, 0.1]])
+    weight = torch.tensor([[0.3, 0.695, 0.005], [0.3, 0.4, 0.3]])
+    new_loc, new_scale, new_weight = reseed_dead_component(loc, scale, weight)
+    torch.testing.assert_close(new_loc[0], torch.tensor([0.0, 0.8, 1.2]))
+    torch.testing.assert_close(new_scale[0], torch.tensor([0.2, 0.4, 0.4]))
+    torch.testing.assert_close(new_weight[0], torch.tensor([0.3, 0.35, 0.35]))
+    torch.testing.assert_close(new_weight.sum(-1), torch.ones(2))
+    for new, old in ((new_loc, loc), (new_scale, scale), (new_weight, weight)):
+        torch.testing.assert_close(new[1], old[1])
+    # The pair keeps the heaviest's mean; the mixture's mean moves only by the dead component's share.
+    assert abs(float((new_loc[0] * new_weight[0]).sum() - (loc[0] * weight[0]).sum())) < 0.005 * 5 + 1e-6

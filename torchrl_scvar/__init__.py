@@ -7,6 +7,7 @@ safe-RL baselines on one code path.
 from torchrl_scvar._validation import set_validate_args
 from torchrl_scvar.bellman_em import BellmanEMEstimator, bellman_em_target, blend_sizes
 from torchrl_scvar.mixture import (
+    DEAD_WEIGHT,
     DEFAULT_MIN_SCALE,
     component_counts,
     em_step,
@@ -16,6 +17,7 @@ from torchrl_scvar.mixture import (
     mixture_moments,
     mixture_quantile,
     mixture_statistics,
+    reseed_dead_component,
     sample_mixture,
     wasserstein1_between,
     wasserstein1_to_samples,

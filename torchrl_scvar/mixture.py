@@ -23,6 +23,7 @@ from torchrl_scvar._validation import (
 )
 
 __all__ = [
+    "DEAD_WEIGHT",
     "DEFAULT_MIN_SCALE",
     "SAMPLING_METHODS",
     "component_counts",
@@ -33,6 +34,7 @@ __all__ = [
     "mixture_moments",
     "mixture_quantile",
     "mixture_statistics",
+    "reseed_dead_component",
     "sample_mixture",
     "wasserstein1_between",
     "wasserstein1_to_samples",
@@ -42,6 +44,10 @@ DEFAULT_MIN_SCALE = 1e-3
 """Smallest component scale that EM and the critic head produce (in units of the cost return)."""
 
 SAMPLING_METHODS = ("allocate", "stratified", "iid")
+
+DEAD_WEIGHT = 0.01
+"""A component lighter than this counts as dead: EM gives it (almost) no responsibility, so it no longer moves,
+while SCVaR, blind to weights, still sees it (docs/paper_errata.md §4)."""
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 # exp() of anything below this is a float32 denormal, which is ~25x slower to compute with on CPUs.
@@ -456,3 +462,28 @@ def wasserstein1_between(
     grid = low.unsqueeze(-1) + (high - low).unsqueeze(-1) * steps
     gap = (mixture_cdf(grid, *first) - mixture_cdf(grid, *second)).abs()
     return torch.trapezoid(gap, grid, dim=-1)
+
+
+def reseed_dead_component(
+    loc: Tensor, scale: Tensor, weight: Tensor, dead_weight: float = DEAD_WEIGHT
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Where a mixture's lightest component is dead (weight below ``dead_weight``), split the heaviest one in two in
+    its place: both halves get the heaviest's scale and half the two components' weight, at the heaviest's location
+    plus and minus half its scale (the mean of the pair stays the heaviest's). Other mixtures are unchanged; one
+    component per mixture and call, so a GMM critic regressed on these targets revives its dead components one by
+    one. ``[*batch, K]`` each, K >= 2."""
+    check_mixture(loc, scale, weight)
+    if loc.shape[-1] < 2:
+        raise ValueError(f"reseeding needs K >= 2 components; got K = {loc.shape[-1]}.")
+    lightest, heaviest = weight.argmin(-1, keepdim=True), weight.argmax(-1, keepdim=True)
+    revive = weight.gather(-1, lightest) < dead_weight
+    heavy_loc, heavy_scale = loc.gather(-1, heaviest), scale.gather(-1, heaviest)
+    shared = 0.5 * (weight.gather(-1, heaviest) + weight.gather(-1, lightest))
+
+    def put(values: Tensor, at: Tensor, new: Tensor) -> Tensor:
+        return values.scatter(-1, at, torch.where(revive, new, values.gather(-1, at)))
+
+    loc = put(put(loc, lightest, heavy_loc + 0.5 * heavy_scale), heaviest, heavy_loc - 0.5 * heavy_scale)
+    scale = put(scale, lightest, heavy_scale)
+    weight = put(put(weight, lightest, shared), heaviest, shared)
+    return loc, scale, weight

@@ -42,6 +42,11 @@ class GMMHead(nn.Module):
     identical components identical forever, and a component that starts far from every cost return gets no
     responsibility and dies where it stands (where SCVaR, blind to weights, still sees it; docs/paper_errata.md §4).
     The range should cover the plausible returns, e.g. ``(0, max_cost / (1 - gamma))``.
+
+    With ``nonnegative_loc`` the locations are ``softplus(.)``: a cost return is never negative where costs are not,
+    and an unbounded head can put a component's CVaR below 0 (measured on HopperVelocity: SCVaR -5.2 at the replay
+    actions), which the actor then exploits. The initial locations are then spread over ``loc_range`` clipped below
+    at ``min_scale``.
     """
 
     def __init__(
@@ -51,6 +56,7 @@ class GMMHead(nn.Module):
         *,
         loc_range: tuple[float, float] = (0.0, 1.0),
         min_scale: float = DEFAULT_MIN_SCALE,
+        nonnegative_loc: bool = False,
     ) -> None:
         super().__init__()
         check_positive_int(num_components, "num_components")
@@ -59,20 +65,28 @@ class GMMHead(nn.Module):
             raise ValueError(f"loc_range must be (low, high) with high >= low; got {loc_range}.")
         if not min_scale > 0:
             raise ValueError(f"min_scale must be > 0; got {min_scale}.")
-        self.num_components, self.min_scale = num_components, min_scale
+        self.num_components, self.min_scale, self.nonnegative_loc = num_components, min_scale, nonnegative_loc
+        if nonnegative_loc and low < 0:
+            raise ValueError(f"nonnegative_loc needs loc_range with low >= 0; got {loc_range}.")
         # One layer for the three parameter groups: [loc | raw scale | logit], each K wide.
         self.linear = nn.Linear(in_features, 3 * num_components)
         spacing = (high - low) / num_components
         with torch.no_grad():
             self.linear.weight.mul_(0.01)
             loc_bias, scale_bias, logit_bias = self.linear.bias.view(3, num_components)
-            loc_bias.copy_(low + spacing * (torch.arange(num_components) + 0.5))
+            initial_loc = low + spacing * (torch.arange(num_components) + 0.5)
+            if nonnegative_loc:  # softplus^-1
+                initial_loc = initial_loc.clamp_min(min_scale)
+                initial_loc = initial_loc + torch.log(-torch.expm1(-initial_loc))
+            loc_bias.copy_(initial_loc)
             initial_scale = max(0.5 * (high - low) - min_scale, 1e-2)
             scale_bias.fill_(initial_scale + math.log(-math.expm1(-initial_scale)))
             logit_bias.zero_()
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         loc, raw_scale, logit = self.linear(features).chunk(3, dim=-1)
+        if self.nonnegative_loc:
+            loc = nn.functional.softplus(loc)
         return loc, nn.functional.softplus(raw_scale) + self.min_scale, torch.softmax(logit, dim=-1)
 
 
@@ -172,6 +186,7 @@ def make_cost_critic(
     num_components: int = 4,
     loc_range: tuple[float, float] = (0.0, 1.0),
     min_scale: float = DEFAULT_MIN_SCALE,
+    nonnegative_loc: bool = False,
     in_keys: Sequence[NestedKey] = ("observation", "action"),
 ) -> TensorDictModule:
     """A cost critic network of one kind (see :mod:`torchrl_scvar.objectives.cost_critics`).
@@ -182,6 +197,7 @@ def make_cost_critic(
 
     ``in_features`` is the size of the concatenated inputs (observation + action for (s, a) critics, the
     observation for PPO's state critics). An ensemble (CAL) is one ``"scalar"`` network replicated by the loss.
+    ``nonnegative_loc``: the GMM head's locations >= 0 (:class:`GMMHead`).
     """
     check_choice(kind, "kind", COST_CRITIC_KINDS)
     in_keys = list(in_keys)
@@ -191,5 +207,11 @@ def make_cost_critic(
         return TensorDictModule(
             StackedCritic(in_features, hidden), in_keys=in_keys, out_keys=["cost_value", "cost_variance"]
         )
-    head = GMMHead(hidden[-1] if hidden else in_features, num_components, loc_range=loc_range, min_scale=min_scale)
+    head = GMMHead(
+        hidden[-1] if hidden else in_features,
+        num_components,
+        loc_range=loc_range,
+        min_scale=min_scale,
+        nonnegative_loc=nonnegative_loc,
+    )
     return TensorDictModule(_Trunk(in_features, hidden, head), in_keys=in_keys, out_keys=list(GMM_KEYS))

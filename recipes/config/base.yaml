@@ -25,8 +25,10 @@ loss:
   num_components: 4        # K
   blend: 0.6               # beta
   num_samples: 500         # M
-  regression: parameters   # parameters (the paper) or moments (docs/paper_errata.md §6)
-  weight_floor: 0.0        # SCVaR leaves out components lighter than this (docs/paper_errata.md §4; 0 = the paper)
+  regression: null         # parameters (the paper) or moments (docs/paper_errata.md §6); null: the preset's
+  reseed_dead: null        # split the heaviest component into a dead one's place in the GMM targets (ours); null: the preset's (the paper: no)
+  nonnegative_loc: null    # the GMM head's locations >= 0 (ours); null: the preset's (the paper: no)
+  weight_floor: null       # SCVaR leaves out components lighter than this (docs/paper_errata.md §4); null: the preset's (the paper: 0)
   loc_range: null          # [low, high] the GMM head spreads its initial locations over; null: [0, the env's largest discounted cost return]
   augmented_scale: null    # WC-SAC's damp_scale / CAL's c; null: the preset's (10 for wcsac, cal, gmm_cal; 0 otherwise)
   nonnegative_coefficient: null  # clamp the actor's risk coefficient at 0; null: the preset's (CAL yes, WC-SAC no: official)

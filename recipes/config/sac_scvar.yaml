@@ -4,12 +4,12 @@ defaults:
   - base
   - _self_
 
-algorithm: gmm_ssac        # sac, sac_lag, wcsac, cal, gmm_ssac, gmm_sac_lag, gmm_cal, gmm_mc_cvar, gmm_mixture_cvar, gmm_max_cvar, gmm_adaptive_alpha
+algorithm: gmm_ssac        # sac, sac_lag, wcsac, cal, gmm_ssac, gmm_sac_lag, gmm_cal, gmm_mc_cvar, gmm_mixture_cvar, gmm_max_cvar, gmm_adaptive_alpha, gmm_ssac_plus (ours)
 buffer_device: cpu
 
 loss:
   entropy_init: 1.0
-  dual: batch              # batch (Eq. 22, the paper), statewise (kappa(s) per state, on the policy's actions) or initial (kappa on the initial states' risk)
+  dual: null               # null: the preset's (the paper: batch); batch (Eq. 22, the paper), statewise (kappa(s) per state, on the policy's actions) or initial (kappa on the initial states' risk)
   dual_cap: 100.0          # statewise: the largest kappa(s)
   dual_warmup: 128         # statewise: updates without a dual step
 

@@ -22,6 +22,7 @@ def test_the_known_environments():
         "SafetyCarButton1",
         "SafetyCarCircle1",
         "RiskToy",
+        "RiskToySmooth",
     }
 
 

@@ -94,3 +94,14 @@ def test_bad_parameters_are_rejected():
         RiskToyEnv(catastrophe_probability=1.5)
     with pytest.raises(ValueError, match="route_length"):
         RiskToyEnv(route_length=2)
+
+
+def test_the_smooth_variant_takes_the_shortcut_with_probability_sigmoid_of_a_over_tau():
+    env = make_env("RiskToySmooth", num_envs=20000, seed=0)
+    assert env.base_env.route_temperature == 0.1
+    for action, expected in ((0.0, 0.5), (0.1, 1 / (1 + math.exp(-1))), (-0.2, 1 / (1 + math.exp(2)))):
+        state = env.reset()
+        state["action"] = torch.full((20000, 1), action)
+        after = env.step(state)["next"]
+        shortcut = (after["node"] == env.base_env.cliff).float().mean().item()
+        assert shortcut == pytest.approx(expected, abs=0.015)

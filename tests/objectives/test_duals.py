@@ -77,3 +77,18 @@ def test_ppo_keeps_its_own_dual_signal():
 
     with pytest.raises(ValueError, match="dual_signal"):
         make_ppo_loss("gmm_sppo", dual="initial")
+
+
+def test_the_fixed_preset_takes_its_own_options_and_a_users_explicit_value_wins():
+    from torchrl_scvar.objectives import StatewiseLagrange
+
+    plus = make_loss("gmm_ssac_plus")
+    critic = plus.constraint.cost_critic
+    assert isinstance(plus.constraint.lagrange, StatewiseLagrange) and plus.constraint.dual == "statewise"
+    assert critic.regression == "moments" and critic.reseed_dead and plus.constraint.risk.weight_floor == 0.02
+    assert plus.cost_critic_network.module.head.nonnegative_loc
+    override = make_loss("gmm_ssac_plus", regression="parameters", dual="batch")
+    assert override.constraint.cost_critic.regression == "parameters" and override.constraint.dual == "batch"
+    paper = make_loss("gmm_ssac")
+    assert paper.constraint.dual == "batch" and paper.constraint.cost_critic.regression == "parameters"
+    assert not paper.constraint.cost_critic.reseed_dead and paper.constraint.risk.weight_floor == 0.0

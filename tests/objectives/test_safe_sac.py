@@ -69,7 +69,7 @@ def test_every_tensor_appears_once_in_the_state_dict(algorithm):
             == sum(key.startswith("target_cost_critic_network_params.") for key in state)
             > 0
         )
-        assert not any(key.startswith("constraint.") and "network" in key for key in state)
+        assert not any(key.startswith("constraint.cost_critic") for key in state)
 
 
 def gradient_owners(loss, term, batch):

@@ -65,7 +65,18 @@ ENVS: dict[str, EnvInfo] = {
         max_step_cost=1.25,
         max_episode_cost=1.25,
     ),
+    "RiskToySmooth": EnvInfo(
+        1.0,
+        10,
+        "toy",
+        "RiskToy with the shortcut taken with probability sigmoid(a / 0.1): the risk is smooth in the action",
+        max_step_cost=1.25,
+        max_episode_cost=1.25,
+    ),
 }
+
+# The toy envs' settings beside the defaults of RiskToyEnv.
+TOY_OPTIONS = {"RiskToy": {}, "RiskToySmooth": {"route_temperature": 0.1}}
 
 
 def env_info(name: str) -> EnvInfo:
@@ -147,7 +158,7 @@ def _base_env(name: str, info: EnvInfo, device, num_envs: int) -> tuple[EnvBase,
     if info.family == "toy":
         from torchrl_scvar.envs.risk_toy import RiskToyEnv
 
-        return RiskToyEnv(num_envs, device=device), [StepCounter(max_steps=info.horizon)]
+        return RiskToyEnv(num_envs, device=device, **TOY_OPTIONS[name]), [StepCounter(max_steps=info.horizon)]
     if info.family == "velocity":
         return _velocity_env(name, info, device, num_envs), [DoubleToFloat(in_keys=["observation"])]
     if num_envs != 1:

@@ -30,6 +30,12 @@ So an expectation constraint (SAC-Lag) and a Gaussian CVaR constraint (WC-SAC at
 underestimates the tail because p = alpha) both accept the shortcut, while the true CVaR and SCVaR reject it.
 Undiscounted returns (step reward -0.1, goals 1.0 and 1.5): safe 0.2 reward / 0.8 cost; shortcut 0.7 / 0 (90%) or
 -0.2 / 1.25 (10%, a cost-limit violation).
+
+The smooth variant (``route_temperature=tau``, env ``RiskToySmooth``): at the junction the shortcut is taken with
+probability ``q(a) = sigmoid(a / tau)`` instead of when ``a > 0``. The law of the cost return from the junction is
+then the mixture ``(1 - q) safe + q shortcut``, smooth in the action, so the risk of the policy is differentiable
+and a risk model is judged by its ranking, not by SAC's pathwise gradient through a step in the action (with the
+sign, the critic is a step and its slope on the shortcut side points deeper into it).
 """
 
 from __future__ import annotations
@@ -63,6 +69,7 @@ class RiskToyEnv(EnvBase):
         step_reward: float = -0.1,
         safe_goal_reward: float = 1.0,
         shortcut_goal_reward: float = 1.5,
+        route_temperature: float | None = None,
         device: torch.device | str | None = None,
         seed: int | None = None,
     ) -> None:
@@ -74,6 +81,9 @@ class RiskToyEnv(EnvBase):
             )
         if catastrophe_cost < 0 or safe_cost < 0:
             raise ValueError("catastrophe_cost and safe_cost must be >= 0.")
+        if route_temperature is not None and not route_temperature > 0:
+            raise ValueError(f"route_temperature must be > 0 (or None for the sign rule); got {route_temperature}.")
+        self.route_temperature = route_temperature
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.catastrophe_probability, self.catastrophe_cost = catastrophe_probability, catastrophe_cost
         self.safe_cost, self.route_length, self.step_reward = safe_cost, route_length, step_reward
@@ -114,7 +124,12 @@ class RiskToyEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         node, length = self.node, self.route_length
-        shortcut = tensordict.get("action")[..., 0] > 0
+        action = tensordict.get("action")[..., 0]
+        if self.route_temperature is None:
+            shortcut = action > 0
+        else:
+            draw = torch.rand(self.batch_size, generator=self._generator, device=self.device)
+            shortcut = draw < torch.sigmoid(action / self.route_temperature)
         fall = torch.rand(self.batch_size, generator=self._generator, device=self.device) < self.catastrophe_probability
         at_junction = node == 0
         on_safe_route = (node >= 1) & (node < length)

@@ -32,12 +32,12 @@ from torchrl_scvar._validation import (
     check_probability,
     validation,
 )
+from torchrl_scvar.mixture import DEAD_WEIGHT
 from torchrl_scvar.objectives.cost_critics import CostCritic, GMMCostCritic
 from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, StatewiseLagrange
 from torchrl_scvar.risk import RiskMeasure, gaussian_cvar
 
 __all__ = [
-    "DEAD_WEIGHT",
     "DUALS",
     "ConstrainedLoss",
     "ConstraintHost",
@@ -47,10 +47,6 @@ __all__ = [
 ]
 
 DUALS = ("batch", "statewise", "initial")
-
-# A mixture component lighter than this counts as dead in the diagnostics: EM gives it (almost) no responsibility,
-# so it no longer moves, while SCVaR, blind to weights, still sees it (docs/paper_errata.md §4).
-DEAD_WEIGHT = 0.01
 
 
 def discounted_threshold(cost_limit: float, gamma: float, horizon: int) -> float:

@@ -24,7 +24,7 @@ from torch import Tensor
 
 from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
 from torchrl_scvar.bellman_em import bellman_em_target, blend_sizes
-from torchrl_scvar.mixture import DEFAULT_MIN_SCALE, SAMPLING_METHODS
+from torchrl_scvar.mixture import DEFAULT_MIN_SCALE, SAMPLING_METHODS, reseed_dead_component
 
 __all__ = [
     "CostCritic",
@@ -200,6 +200,8 @@ class GMMCostCritic(CostCritic):
         blend, num_samples, em_iters, method, min_scale: see :func:`~torchrl_scvar.bellman_em_target`
             (Table 1: beta 0.6, M 500, one EM iteration).
         regression: ``"parameters"`` (default) or ``"moments"``.
+        reseed_dead: where a target's lightest component is dead, split its heaviest one in its place
+            (:func:`~torchrl_scvar.mixture.reseed_dead_component`; ours, off by default: the paper lets them be).
     """
 
     expected_outputs = 3
@@ -215,6 +217,7 @@ class GMMCostCritic(CostCritic):
         method: str = "allocate",
         regression: str = "parameters",
         min_scale: float = DEFAULT_MIN_SCALE,
+        reseed_dead: bool = False,
     ) -> None:
         super().__init__(network)
         check_positive_int(num_components, "num_components")
@@ -226,6 +229,9 @@ class GMMCostCritic(CostCritic):
         self._num_components = num_components
         self.blend, self.num_samples, self.em_iters = blend, num_samples, em_iters
         self.method, self.regression, self.min_scale = method, regression, min_scale
+        if reseed_dead and num_components < 2:
+            raise ValueError("reseed_dead needs num_components >= 2.")
+        self.reseed_dead = reseed_dead
 
     @property
     def num_components(self) -> int:
@@ -241,7 +247,7 @@ class GMMCostCritic(CostCritic):
 
     def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
         loc, scale, weight = self.mixture(prediction)
-        return bellman_em_target(
+        target = bellman_em_target(
             loc.detach(),
             scale.detach(),
             weight.detach(),
@@ -255,6 +261,7 @@ class GMMCostCritic(CostCritic):
             method=self.method,
             min_scale=self.min_scale,
         )
+        return reseed_dead_component(*target) if self.reseed_dead else target
 
     def regression_loss(self, prediction, target):
         loc, scale, weight = self.mixture(prediction)

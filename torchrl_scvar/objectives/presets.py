@@ -15,7 +15,13 @@ gmm_mc_cvar        GMM          Monte-Carlo CVaR (5000 samples)  kappa
 gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
+gmm_ssac_plus      GMM          SCVaR (alpha 0.5), floor 0.02    kappa(s), state-wise (ours; see below)
 ================== ============ ================================ ==================================================
+
+``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
+policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
+locations). It is a candidate: the five-seed comparison on the toys that would make it the recommended preset has
+not been run yet (docs/losses.md).
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
 ``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR) and ``gmm_sppo`` (GMM critic,
@@ -24,6 +30,7 @@ SCVaR). The paper's other PPO baselines (CPPO, CVaR-CPO, SDAC, SDPO, SRCPO) are 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -82,6 +89,9 @@ class Algorithm:
     augmented_scale: float = 0.0
     nonnegative_coefficient: bool = False
     adaptive_risk_level: bool = False
+    options: tuple[tuple[str, object], ...] = ()
+    """The preset's own values of the :data:`PRESET_OPTIONS` of :class:`ConstraintOptions` (the paper's
+    elsewhere); a user's explicit value wins."""
 
     @property
     def constrained(self) -> bool:
@@ -128,6 +138,29 @@ ALGORITHMS: dict[str, Algorithm] = {
         alpha=0.5,
         adaptive_risk_level=True,
     ),
+    "gmm_ssac_plus": Algorithm(
+        "ours, not the paper's: GMM-SSAC with a state-wise dual on the policy's actions, live components (weight "
+        "floor 0.02, dead components reseeded), the moments regression and non-negative locations",
+        "gmm",
+        "scvar",
+        alpha=0.5,
+        options=(
+            ("dual", "statewise"),
+            ("weight_floor", 0.02),
+            ("reseed_dead", True),
+            ("regression", "moments"),
+            ("nonnegative_loc", True),
+        ),
+    ),
+}
+
+# Settings of ConstraintOptions whose None means "the preset's value, else the paper's" (this one).
+PRESET_OPTIONS = {
+    "regression": "parameters",
+    "weight_floor": 0.0,
+    "reseed_dead": False,
+    "dual": "batch",
+    "nonnegative_loc": False,
 }
 
 
@@ -187,8 +220,13 @@ class ConstraintOptions:
         num_components, regression, blend, num_samples, em_iters, sampling, min_scale: the GMM critic's K, its
             regression (``"parameters"``, the paper, or ``"moments"``), and Bellman-EM's beta, M, iterations and
             sampling method (:class:`~torchrl_scvar.objectives.GMMCostCritic`).
+        nonnegative_loc: the GMM head's locations >= 0 (a cost return never is negative).
+
+    The settings of :data:`PRESET_OPTIONS` (regression, weight_floor, reseed_dead, dual, nonnegative_loc) default to
+    None: the preset's value (``gmm_ssac_plus`` sets them), else the paper's.
         loc_range: where the GMM head spreads its initial locations; None: ``(0, max_cost / (1 - gamma))``, the
             range of discounted cost returns when each step costs at most ``max_cost``.
+        reseed_dead: where a GMM target's lightest component is dead, split its heaviest one in its place (ours).
         ensemble_size: CAL's number of cost critics.
         ucb_k: the UCB's number of standard deviations (CAL, gmm_cal).
         weight_floor: SCVaR leaves out components lighter than this (0: the paper).
@@ -207,7 +245,7 @@ class ConstraintOptions:
     alpha: float | None = None
     hidden: tuple[int, ...] = (256, 256)
     num_components: int = 4
-    regression: str = "parameters"
+    regression: str | None = None
     blend: float = 0.6
     num_samples: int = 500
     em_iters: int = 1
@@ -215,22 +253,28 @@ class ConstraintOptions:
     min_scale: float = DEFAULT_MIN_SCALE
     loc_range: tuple[float, float] | None = None
     max_cost: float = 1.0
+    reseed_dead: bool | None = None
+    nonnegative_loc: bool | None = None
     ensemble_size: int = 4
     ucb_k: float = 0.5
-    weight_floor: float = 0.0
+    weight_floor: float | None = None
     mc_samples: int = 5000
     augmented_scale: float | None = None
     nonnegative_coefficient: bool | None = None
     lagrange_init: float = math.log(2.0)
     fixed_lagrange: bool = False
-    dual: str = "batch"
+    dual: str | None = None
     dual_cap: float = 100.0
     dual_warmup: int = 128
     dual_hidden: tuple[int, ...] = (64, 64)
 
     def __post_init__(self) -> None:
-        check_choice(self.regression, "regression", REGRESSIONS)
-        check_choice(self.dual, "dual", DUALS)
+        if self.regression is not None:
+            check_choice(self.regression, "regression", REGRESSIONS)
+        if self.dual is not None:
+            check_choice(self.dual, "dual", DUALS)
+        if self.weight_floor is not None and not 0 <= self.weight_floor < 1:
+            raise ValueError(f"weight_floor must lie in [0, 1); got {self.weight_floor}.")
         if self.dual == "statewise" and self.fixed_lagrange:
             raise ValueError("fixed_lagrange is for one kappa; dual='statewise' learns kappa(s).")
         check_positive_int(self.num_components, "num_components")
@@ -242,6 +286,16 @@ class ConstraintOptions:
         object.__setattr__(self, "hidden", tuple(self.hidden))
         if self.loc_range is not None:
             object.__setattr__(self, "loc_range", tuple(float(value) for value in self.loc_range))
+
+    def for_preset(self, algorithm: Algorithm) -> ConstraintOptions:
+        """These options with every None of :data:`PRESET_OPTIONS` replaced by the preset's value, else the
+        paper's."""
+        preset = dict(algorithm.options)
+        values = {
+            name: preset.get(name, paper) if getattr(self, name) is None else getattr(self, name)
+            for name, paper in PRESET_OPTIONS.items()
+        }
+        return dataclasses.replace(self, **values)
 
 
 def make_constraint(
@@ -262,7 +316,7 @@ def make_constraint(
     spec = check_algorithm(algorithm)
     if not spec.constrained:
         return None
-    options = ConstraintOptions() if options is None else options
+    options = (ConstraintOptions() if options is None else options).for_preset(spec)
     alpha = spec.alpha if options.alpha is None else options.alpha
     risk = make_risk(
         spec.risk,
@@ -282,6 +336,7 @@ def make_constraint(
         num_components=options.num_components,
         loc_range=loc_range,
         min_scale=options.min_scale,
+        nonnegative_loc=options.nonnegative_loc,
         in_keys=in_keys,
     )
     if spec.cost_critic == "scalar":
@@ -300,6 +355,7 @@ def make_constraint(
             method=options.sampling,
             regression=options.regression,
             min_scale=options.min_scale,
+            reseed_dead=options.reseed_dead,
         )
     return CostConstraint(
         critic,

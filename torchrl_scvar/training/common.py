@@ -73,7 +73,7 @@ def evaluate(settings, policy, episodes: int, seed: int) -> dict[str, float]:
     (``settings``: the run's :class:`~torchrl_scvar.training.config.Settings`, for its horizon and cost limit). The
     batched RiskToy env runs all episodes at once; other envs run them one after another."""
     config, horizon, cost_limit = settings.config, settings.horizon, settings.cost_limit
-    batched = config["env"] == "RiskToy"
+    batched = settings.env.family == "toy"
     env = make_env(config["env"], seed=seed, device=config["env_device"], num_envs=episodes if batched else 1)
     ends = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -68,6 +68,8 @@ COMMON_NUMBERS = {
     "network.hidden_size": Number(1, integer=True),
     "network.hidden_layers": Number(1, integer=True),
 }
+# Named choices whose null means the preset's value.
+PRESET_CHOICES = ("loss.regression", "loss.dual")
 COMMON_CHOICES = {
     "env": ENVS,
     "collector.kind": COLLECTORS,
@@ -133,6 +135,8 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
     problems = []
     for key, accepted in {"algorithm": recipe.algorithms, **COMMON_CHOICES, **recipe.choices}.items():
         value = _get(config, key)
+        if value is None and key in PRESET_CHOICES:
+            continue
         if value not in accepted:
             problems.append(f"{key}={value!r} is not one of {sorted(accepted)}")
     for key in ("device", "env_device"):
@@ -217,6 +221,8 @@ def resolve_settings(config: Mapping) -> Settings:
         blend=loss["blend"],
         num_samples=loss["num_samples"],
         weight_floor=loss["weight_floor"],
+        reseed_dead=loss["reseed_dead"],
+        nonnegative_loc=loss["nonnegative_loc"],
         augmented_scale=loss["augmented_scale"],
         nonnegative_coefficient=loss["nonnegative_coefficient"],
         **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
