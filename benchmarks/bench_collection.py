@@ -14,15 +14,12 @@ import time
 
 import gymnasium
 import numpy as np
-from hydra import compose, initialize_config_dir
-from omegaconf import open_dict
 from torchrl.envs.utils import RandomPolicy
 
+from recipes import compose_config
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.envs.velocity import make_velocity_task
 from torchrl_scvar.training.factories import make_collector
-
-RECIPES = __import__("pathlib").Path(__file__).resolve().parents[1] / "recipes"
 
 
 def raw_steps_per_second(frames: int, num_envs: int = 1) -> float:
@@ -57,11 +54,7 @@ def rollout_frames_per_second(env, steps: int) -> float:
 
 
 def recipe_config(*overrides):
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base=None):
-        config = compose(config_name="sac_scvar", overrides=list(overrides))
-    with open_dict(config):
-        config.pop("hydra", None)
-    return config
+    return compose_config("sac_scvar", overrides)
 
 
 def collector_frames_per_second(kind: str, frames: int, num_envs: int = 1) -> float:

@@ -17,29 +17,21 @@ import argparse
 import statistics
 import tempfile
 import time
-from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import open_dict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from benchmarks._timing import make_sac_update, median_ms
+from recipes import compose_config
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.modules import make_actor
 from torchrl_scvar.training.checkpoint import Checkpointer
 from torchrl_scvar.training.plot import read_scalar
 from torchrl_scvar.utils import configure_cpu_allocator
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-
 
 def recipe_config(*overrides):
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base=None):
-        config = compose(config_name="sac_scvar", overrides=list(overrides))
-    with open_dict(config):
-        config.pop("hydra", None)
-    return config
+    return compose_config("sac_scvar", overrides)
 
 
 def env_step_with_actor_ms(steps: int = 2000) -> float:

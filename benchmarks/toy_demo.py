@@ -15,15 +15,16 @@ expectation constraint (SAC-Lag) and the Gaussian-CVaR constraint at alpha = 0.1
 from __future__ import annotations
 
 import argparse
+import re
 import shutil
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from omegaconf import OmegaConf, open_dict
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from recipes import compose_config
 from recipes.sac_scvar import train as run
 from torchrl_scvar.envs import RiskToyEnv, make_env
 from torchrl_scvar.training.checkpoint import Checkpointer
@@ -33,7 +34,6 @@ from torchrl_scvar.training.plot import main as plot_main
 from torchrl_scvar.training.plot import read_scalar
 
 ROOT = Path(__file__).resolve().parents[1]
-RECIPE_CONFIG = ROOT / "recipes" / "config"
 # (label, preset, extra overrides)
 VARIANTS = (
     ("gmm_ssac", "gmm_ssac", ()),
@@ -42,15 +42,16 @@ VARIANTS = (
     ("gmm_ssac, weight floor 0.01", "gmm_ssac", ("loss.weight_floor=0.01",)),
     ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",)),
     ("gmm_ssac, moments regression", "gmm_ssac", ("loss.regression=moments",)),
+    ("gmm_ssac_plus (ours)", "gmm_ssac_plus", ()),
 )
 
 
-def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=()):
+def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=(), env: str = "RiskToy"):
     overrides = [
         *extra,
         f"algorithm={algorithm}",
         f"seed={seed}",
-        "env=RiskToy",
+        f"env={env}",
         f"run_dir={run_dir}",
         "collector.num_envs=16",
         "collector.frames_per_batch=256",
@@ -68,17 +69,13 @@ def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=())
     ]
     if algorithm != "sac_lag":
         overrides.append("loss.alpha=0.1")  # p = alpha = 0.1: where the Gaussian fit underestimates the tail
-    with initialize_config_dir(config_dir=str(RECIPE_CONFIG), version_base=None):
-        config = compose(config_name="sac_scvar", overrides=overrides)
-    with open_dict(config):
-        config.pop("hydra", None)
-    return config
+    return compose_config("sac_scvar", overrides)
 
 
 def route_of(run_dir: Path) -> str:
     """The route the run's final deterministic policy takes at the junction."""
     config = OmegaConf.load(run_dir / "config.yaml")
-    loss, actor = make_sac_loss(resolve_settings(config), make_env("RiskToy"))
+    loss, actor = make_sac_loss(resolve_settings(config), make_env(config.env))
     loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
     junction = torch.nn.functional.one_hot(torch.zeros(1, dtype=torch.long), RiskToyEnv().num_nodes).float()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -91,6 +88,8 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--frames", type=int, default=16384)
     parser.add_argument("--reuse", action="store_true", help="keep runs that already reached their frame budget")
+    parser.add_argument("--env", default="RiskToy", choices=("RiskToy", "RiskToySmooth"))
+    parser.add_argument("--variants", nargs="*", default=None, help="labels of VARIANTS to run (default: all)")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "toy_demo", help="where the runs and results go")
     parser.add_argument(
         "--docs", action="store_true", help="write the table and figures into docs/ (the committed results) too"
@@ -98,13 +97,14 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     base = args.out
     rows, runs = [], []
-    for label, algorithm, extra in VARIANTS:
+    variants = [v for v in VARIANTS if args.variants is None or v[0] in args.variants]
+    for label, algorithm, extra in variants:
         for seed in range(args.seeds):
-            run_dir = base / f"{label.replace(', ', '-').replace(' ', '_')}-s{seed}"
+            run_dir = base / f"{re.sub(r'[^A-Za-z0-9_.]+', '-', label).strip('-')}-s{seed}"
             latest = Checkpointer(run_dir).latest()
             if not (args.reuse and latest is not None and int(latest.name) == args.frames):
                 shutil.rmtree(run_dir, ignore_errors=True)
-                run(demo_config(algorithm, seed, args.frames, run_dir, extra))
+                run(demo_config(algorithm, seed, args.frames, run_dir, extra, args.env))
             last = {
                 name: read_scalar(run_dir, f"eval/{name}")[1][-1]
                 for name in ("violation_rate", "episode_reward", "episode_cost")
@@ -139,8 +139,8 @@ def main(argv=None) -> None:
     ]
     for output in outputs:
         (output / "toy_demo.md").write_text(
-            f"# The risk toy CMDP: which route each algorithm learns\n\n`python -m benchmarks.toy_demo --seeds "
-            f"{args.seeds} --frames {args.frames} --docs`\n\n" + "\n".join(lines) + "\n"
+            f"# The risk toy CMDP ({args.env}): which route each algorithm learns\n\n`python -m benchmarks.toy_demo "
+            f"--env {args.env} --seeds {args.seeds} --frames {args.frames} --docs`\n\n" + "\n".join(lines) + "\n"
         )
     print("\n".join(lines))
 

@@ -2,8 +2,7 @@
 
 from pathlib import Path
 
-from hydra import compose, initialize_config_dir
-from omegaconf import open_dict
+from recipes import compose_config
 
 RECIPES = Path(__file__).resolve().parents[2] / "recipes"
 
@@ -33,8 +32,4 @@ TOY = {
 
 def toy_config(run_dir, *overrides, recipe="sac_scvar"):
     """The recipe's configuration as Hydra composes it, with the toy overrides."""
-    with initialize_config_dir(config_dir=str(RECIPES / "config"), version_base=None):
-        config = compose(config_name=recipe, overrides=[*TOY[recipe], f"run_dir={run_dir}", *overrides])
-    with open_dict(config):
-        config.pop("hydra", None)
-    return config
+    return compose_config(recipe, [*TOY[recipe], f"run_dir={run_dir}", *overrides])
