@@ -39,3 +39,11 @@ def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
 def test_ppo_recipe_rejects_sac_presets(tmp_path):
     with pytest.raises(ConfigError, match="algorithm='gmm_ssac' is not one of"):
         run(toy_config(tmp_path / "run", "algorithm=gmm_ssac", recipe="ppo_scvar"))
+
+
+def test_ppo_recipe_rejects_a_misspelt_dual_signal_before_any_directory_is_made(tmp_path):
+    with pytest.raises(
+        ConfigError, match="loss.dual_signal='state' is not one of \\['episode_cost', 'initial', 'states'\\]"
+    ):
+        run(toy_config(tmp_path / "run", "loss.dual_signal=state", recipe="ppo_scvar"))
+    assert not (tmp_path / "run").exists()
