@@ -92,3 +92,17 @@ def test_the_fixed_preset_takes_its_own_options_and_a_users_explicit_value_wins(
     paper = make_loss("gmm_ssac")
     assert paper.constraint.dual == "batch" and paper.constraint.cost_critic.regression == "parameters"
     assert not paper.constraint.cost_critic.reseed_dead and paper.constraint.risk.weight_floor == 0.0
+
+
+def test_states_whose_kappa_sits_at_the_cap_are_logged_as_infeasible():
+    loss = make_loss("gmm_ssac", dual="statewise", dual_cap=2.0)
+    network = loss.constraint.lagrange.network
+    observation = make_batch()["observation"]
+    with torch.no_grad():
+        network[-1].weight.zero_()
+        network[-1].weight[0, 0] = 100.0  # kappa(s) at the cap where the first hidden unit is active
+    kappa = loss.constraint.kappa(observation)
+    out = loss.constraint.diagnostics(loss.cost_distribution(make_batch()), torch.zeros(32), kappa=kappa)
+    expected = (kappa >= 2.0 * (1 - 1e-6)).float().mean()
+    assert 0 < expected < 1
+    torch.testing.assert_close(out["infeasible_states"], expected)

@@ -135,7 +135,7 @@ class CostConstraint(nn.Module):
     def out_keys(self) -> list[str]:
         """The entries :meth:`ConstraintHost.constraint_terms` writes."""
         keys = ["loss_cost_critic", "loss_lagrange", "risk", "kappa"] + (
-            ["kappa_max"] if self.dual == "statewise" else []
+            ["kappa_max", "infeasible_states"] if self.dual == "statewise" else []
         )
         if isinstance(self.cost_critic, GMMCostCritic):
             keys += ["cost_weight_mean", "risk_component_histogram", "dead_components", "dead_cvar_max"]
@@ -172,11 +172,14 @@ class CostConstraint(nn.Module):
         the histogram of the component with the largest CVaR (SCVaR's arg-max), the mean number of dead components
         (weight below :data:`DEAD_WEIGHT`) per state-action pair, the largest CVaR among them (0 if none) and the
         fraction of pairs whose SCVaR arg-max is a dead component. ``kappa``: the dual weight used (kappa(s) of the
-        batch's states for ``dual="statewise"``: its mean and its largest are logged)."""
+        batch's states for ``dual="statewise"``: its mean, its largest, and the share of states at the cap, whose
+        constraint looks infeasible, are logged)."""
         kappa = self.kappa() if kappa is None else kappa
         out = {"risk": risk.detach().mean(), "kappa": kappa.detach().mean()}
         if self.dual == "statewise":
+            # A state whose kappa(s) sits at the cap looks infeasible: no action there meets Risk <= d.
             out["kappa_max"] = kappa.detach().max()
+            out["infeasible_states"] = (kappa.detach() >= self.lagrange.cap * (1 - 1e-6)).float().mean()
         if isinstance(self.cost_critic, GMMCostCritic):
             with torch.no_grad():
                 loc, scale, weight = mixture
