@@ -22,3 +22,12 @@ def test_the_docs_have_snippets():
 def test_each_snippet_runs_as_written(snippet, monkeypatch):
     monkeypatch.chdir(ROOT)
     exec(compile(snippet, "<snippet>", "exec"), {})
+
+
+@pytest.mark.parametrize("page", PAGES + [ROOT / "CONTRIBUTING.md"], ids=lambda page: page.name)
+def test_every_relative_link_resolves_inside_the_repository(page):
+    for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+        if target.startswith(("http://", "https://")):
+            continue
+        resolved = (page.parent / target).resolve()
+        assert resolved.exists() and ROOT in resolved.parents, f"{page.name}: {target}"
