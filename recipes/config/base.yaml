@@ -3,7 +3,7 @@ defaults:
   - override hydra/hydra_logging: disabled
   - override hydra/job_logging: disabled
 
-env: HopperVelocity        # HopperVelocity, AntVelocity, SafetyCarGoal1, SafetyCarButton1, SafetyCarCircle1, RiskToy, RiskToySmooth
+env: HopperVelocity        # HopperVelocity, AntVelocity, SafetyCarGoal1, SafetyCarButton1, SafetyCarCircle1, RiskToy, RiskToySmooth, RiskToySpread
 seed: 0
 device: cpu                # learner device
 env_device: cpu

@@ -23,6 +23,7 @@ def test_the_known_environments():
         "SafetyCarCircle1",
         "RiskToy",
         "RiskToySmooth",
+        "RiskToySpread",
     }
 
 

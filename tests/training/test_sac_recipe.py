@@ -233,3 +233,9 @@ def test_worker_collectors_shut_down_quietly(tmp_path, kind):
     output = result.stdout + result.stderr
     assert "terminate called" not in output and "policy=ProbabilisticActor(" not in output
     assert len(output.splitlines()) < 12, output
+
+
+@pytest.mark.parametrize("env", ["RiskToySmooth", "RiskToySpread"])
+def test_the_other_toys_train_through_the_recipe(env, tmp_path):
+    summary = run(toy_config(tmp_path / "run", f"env={env}", "algorithm=gmm_ssac_plus"))
+    assert summary["frames"] == 256 and 0 <= summary["violation_rate"] <= 1

@@ -73,6 +73,14 @@ ENVS: dict[str, EnvInfo] = {
         max_step_cost=1.25,
         max_episode_cost=1.25,
     ),
+    "RiskToySpread": EnvInfo(
+        4.5,
+        100,
+        "toy",
+        "one recurring state, a crash risk at every step growing with the speed (pure torch)",
+        max_step_cost=5.0,
+        max_episode_cost=5.0,
+    ),
 }
 
 # The toy envs' settings beside the defaults of RiskToyEnv.
@@ -158,6 +166,10 @@ def _base_env(name: str, info: EnvInfo, device, num_envs: int) -> tuple[EnvBase,
     if info.family == "toy":
         from torchrl_scvar.envs.risk_toy import RiskToyEnv
 
+        if name == "RiskToySpread":
+            from torchrl_scvar.envs.spread_toy import SpreadRiskToyEnv
+
+            return SpreadRiskToyEnv(num_envs, device=device), [StepCounter(max_steps=info.horizon)]
         return RiskToyEnv(num_envs, device=device, **TOY_OPTIONS[name]), [StepCounter(max_steps=info.horizon)]
     if info.family == "velocity":
         return _velocity_env(name, info, device, num_envs), [DoubleToFloat(in_keys=["observation"])]
