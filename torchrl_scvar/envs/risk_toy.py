@@ -45,18 +45,48 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["RiskToyEnv"]
+__all__ = ["RiskToyEnv", "TensorToyEnv"]
 
 
-class RiskToyEnv(EnvBase):
+class TensorToyEnv(EnvBase):
+    """What the pure-torch toy CMDPs share: ``num_envs`` copies stepped in one tensor op, an action ``[*batch, 1]``
+    in [-1, 1], a reward ``[*batch, 1]``, their own random generator (seeded by ``set_seed``), and resets that write
+    :meth:`_observe`'s observation with zero cost and cleared flags. A subclass sets its observation spec, then
+    calls :meth:`_finish_init`."""
+
+    batch_locked = True
+
+    def __init__(self, num_envs: int, device) -> None:
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        batch = self.batch_size
+        self.action_spec = Bounded(-1.0, 1.0, (*batch, 1), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded((*batch, 1), dtype=torch.float32, device=self.device)
+        self._generator = torch.Generator(device=self.device)
+
+    def _finish_init(self, seed: int | None) -> None:
+        if seed is not None:
+            self.set_seed(seed)
+
+    def _observe(self, cost: torch.Tensor) -> TensorDict:
+        raise NotImplementedError
+
+    def _reset_observation(self) -> TensorDictBase:
+        out = self._observe(torch.zeros(*self.batch_size, 1, device=self.device))
+        out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
+        out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        self._generator.manual_seed(int(seed) if seed is not None else torch.seed())
+
+
+class RiskToyEnv(TensorToyEnv):
     """The two-route CMDP, batched: ``num_envs`` independent copies step in one tensor op.
 
     Observation: the one-hot of the current node (junction, safe route, shortcut, end), float32, and the node's
     index at ``"node"`` (to read off which route a policy takes). Action: ``[*batch, 1]`` in [-1, 1]; only its sign at
     the junction matters. Cost at ``"cost"``, float32 ``[*batch, 1]``.
     """
-
-    batch_locked = True
 
     def __init__(
         self,
@@ -84,7 +114,7 @@ class RiskToyEnv(EnvBase):
         if route_temperature is not None and not route_temperature > 0:
             raise ValueError(f"route_temperature must be > 0 (or None for the sign rule); got {route_temperature}.")
         self.route_temperature = route_temperature
-        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        super().__init__(num_envs, device)
         self.catastrophe_probability, self.catastrophe_cost = catastrophe_probability, catastrophe_cost
         self.safe_cost, self.route_length, self.step_reward = safe_cost, route_length, step_reward
         self.safe_goal_reward, self.shortcut_goal_reward = safe_goal_reward, shortcut_goal_reward
@@ -98,12 +128,8 @@ class RiskToyEnv(EnvBase):
             node=Categorical(self.num_nodes, (*batch,), dtype=torch.int64, device=self.device),
             shape=batch,
         )
-        self.action_spec = Bounded(-1.0, 1.0, (*batch, 1), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded((*batch, 1), dtype=torch.float32, device=self.device)
         self.node = torch.zeros(batch, dtype=torch.int64, device=self.device)
-        self._generator = torch.Generator(device=self.device)
-        if seed is not None:
-            self.set_seed(seed)
+        self._finish_init(seed)
 
     def _observe(self, cost: torch.Tensor) -> TensorDict:
         observation = torch.nn.functional.one_hot(self.node, self.num_nodes).to(torch.float32)
@@ -117,10 +143,7 @@ class RiskToyEnv(EnvBase):
             self.node.zero_()
         else:
             self.node.masked_fill_(reset.reshape(self.batch_size), 0)
-        out = self._observe(torch.zeros(*self.batch_size, 1, device=self.device))
-        out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
-        out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
-        return out
+        return self._reset_observation()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         node, length = self.node, self.route_length
@@ -152,6 +175,3 @@ class RiskToyEnv(EnvBase):
             {"reward": reward.to(torch.float32).unsqueeze(-1), "done": terminated.clone(), "terminated": terminated}
         )
         return out
-
-    def _set_seed(self, seed: int | None) -> None:
-        self._generator.manual_seed(int(seed) if seed is not None else torch.seed())

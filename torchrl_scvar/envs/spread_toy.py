@@ -39,7 +39,8 @@ from scipy.optimize import brentq
 from scipy.stats import norm
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
+
+from torchrl_scvar.envs.risk_toy import TensorToyEnv
 
 __all__ = ["RISKS", "SpreadRiskToyEnv", "cost_return_risk", "optimal_speed"]
 
@@ -88,11 +89,9 @@ def optimal_speed(risk: str, threshold: float, **kwargs) -> float:
     return brentq(slack, 1e-9, 1.0, xtol=1e-9)
 
 
-class SpreadRiskToyEnv(EnvBase):
+class SpreadRiskToyEnv(TensorToyEnv):
     """The spread-risk CMDP, batched: ``num_envs`` copies step in one tensor op. Observation: a constant
     ``[*batch, 1]`` (one state). Action ``[*batch, 1]`` in [-1, 1]. Cost at ``"cost"``, float32 ``[*batch, 1]``."""
-
-    batch_locked = True
 
     def __init__(
         self,
@@ -107,7 +106,7 @@ class SpreadRiskToyEnv(EnvBase):
             raise ValueError(f"crash_probability must lie in [0, 1]; got {crash_probability}.")
         if not crash_cost >= 0:
             raise ValueError(f"crash_cost must be >= 0; got {crash_cost}.")
-        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        super().__init__(num_envs, device)
         self.crash_probability, self.crash_cost = crash_probability, crash_cost
         batch = self.batch_size
         self.observation_spec = Composite(
@@ -115,21 +114,14 @@ class SpreadRiskToyEnv(EnvBase):
             cost=Unbounded((*batch, 1), dtype=torch.float32, device=self.device),
             shape=batch,
         )
-        self.action_spec = Bounded(-1.0, 1.0, (*batch, 1), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded((*batch, 1), dtype=torch.float32, device=self.device)
-        self._generator = torch.Generator(device=self.device)
-        if seed is not None:
-            self.set_seed(seed)
+        self._finish_init(seed)
 
     def _observe(self, cost: torch.Tensor) -> TensorDict:
         observation = torch.ones(*self.batch_size, 1, device=self.device)
         return TensorDict({"observation": observation, "cost": cost}, self.batch_size, device=self.device)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        out = self._observe(torch.zeros(*self.batch_size, 1, device=self.device))
-        out.set("done", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
-        out.set("terminated", torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device))
-        return out
+        return self._reset_observation()
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         speed = (1 + tensordict.get("action").clamp(-1, 1)) / 2
@@ -138,6 +130,3 @@ class SpreadRiskToyEnv(EnvBase):
         out = self._observe(torch.where(crash, self.crash_cost, 0.0).to(torch.float32))
         out.update({"reward": speed.to(torch.float32), "done": crash.clone(), "terminated": crash})
         return out
-
-    def _set_seed(self, seed: int | None) -> None:
-        self._generator.manual_seed(int(seed) if seed is not None else torch.seed())
