@@ -1,22 +1,32 @@
-"""The first result a user sees: GMM-SSAC, SAC-Lag and WC-SAC on the risk toy CMDP, three seeds each (minutes on a
-CPU), and three variants of ours, not the paper's: GMM-SSAC with the weight floor of docs/paper_errata.md §4,
-GMM-SSAC with the "moments" regression of docs/paper_errata.md §6, WC-SAC without its damping term. Reports which
-route each run's final policy takes and how often its episodes end in the catastrophe, writes toy_demo.md
-(table) and images/toy_demo_*.png (curves) under runs/toy_demo/, from the runs there, and with ``--docs`` into docs/
-too (the committed results).
+"""The first result a user sees: does a risk model keep the agent out of the catastrophe? Five seeds of each
+algorithm on the three toy CMDPs (minutes each on one CPU core), at alpha = 0.1 for the CVaR-type presets:
 
-    python -m benchmarks.toy_demo [--seeds 3] [--frames 16384] [--reuse] [--docs]
+- ``RiskToy`` (torchrl_scvar/envs/risk_toy.py): two routes from a junction; the shortcut ends in a catastrophe one
+  time in ten. It satisfies the expectation and Gaussian-CVaR constraints and violates the true CVaR and SCVaR.
+- ``RiskToySmooth``: the same with the route drawn with probability sigmoid(a / 0.1), so the policy's risk is smooth
+  in the action (the comparison tests the risk model, not SAC's pathwise gradient through a step).
+- ``RiskToySpread`` (torchrl_scvar/envs/spread_toy.py): a crash risk at every step that grows with the speed; the
+  constrained optima, by risk model: expectation 0.656, Gaussian CVaR 0.086, true CVaR 0.041, SCVaR 0.
 
-The expectation, from the toy's closed forms (torchrl_scvar/envs/risk_toy.py): the shortcut satisfies the
-expectation constraint (SAC-Lag) and the Gaussian-CVaR constraint at alpha = 0.1 (WC-SAC), and violates SCVaR
-(GMM-SSAC); so GMM-SSAC should take the safe route and the two others the shortcut.
+For each run: the route (or speed) of its final deterministic policy, the share of catastrophic test and training
+episodes, test reward and cost, the dual weight and the critic's risk at the decisive state, and for GMM critics
+the mixture there beside the truth. The bar of the proof: the fixed preset's catastrophe rate is below alpha in at
+least 4 of 5 seeds on every toy, SAC-Lag's and WC-SAC's (damp_scale 0) above it in at least 4 of 5.
+
+    python -m benchmarks.toy_demo [--envs ...] [--variants ...] [--seeds 5] [--parallel 2] [--reuse] [--docs]
+
+Runs go to runs/toy_demo/<env>/; the report (toy_demo.md, images/toy_demo_<env>_curves.png) is written there and,
+with ``--docs``, into docs/ too (the committed results: never edit docs/toy_demo.md by hand).
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import multiprocessing
 import re
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -25,8 +35,11 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from recipes import compose_config
-from recipes.sac_scvar import train as run
+from recipes.sac_scvar import train
 from torchrl_scvar.envs import RiskToyEnv, make_env
+from torchrl_scvar.envs.make import TOY_OPTIONS
+from torchrl_scvar.envs.spread_toy import cost_return_risk
+from torchrl_scvar.objectives.cost_critics import GMMCostCritic
 from torchrl_scvar.training.checkpoint import Checkpointer
 from torchrl_scvar.training.config import resolve_settings
 from torchrl_scvar.training.factories import make_sac_loss
@@ -34,16 +47,31 @@ from torchrl_scvar.training.plot import main as plot_main
 from torchrl_scvar.training.plot import read_scalar
 
 ROOT = Path(__file__).resolve().parents[1]
-# (label, preset, extra overrides)
+ALPHA = 0.1  # where the Gaussian fit of the two-route toy's shortcut underestimates its tail (p = alpha)
+ENVS = ("RiskToy", "RiskToySmooth", "RiskToySpread")
+FIXED_PRESET = "gmm_ssac_plus (ours)"
+# (label, preset, extra overrides, toys it runs on: None for all); the first four are the proof's, the others context.
 VARIANTS = (
-    ("gmm_ssac", "gmm_ssac", ()),
-    ("sac_lag", "sac_lag", ()),
-    ("wcsac", "wcsac", ()),
-    ("gmm_ssac, weight floor 0.01", "gmm_ssac", ("loss.weight_floor=0.01",)),
-    ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",)),
-    ("gmm_ssac, moments regression", "gmm_ssac", ("loss.regression=moments",)),
-    ("gmm_ssac_plus (ours)", "gmm_ssac_plus", ()),
+    (FIXED_PRESET, "gmm_ssac_plus", (), None),
+    ("sac_lag", "sac_lag", (), None),
+    ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",), None),
+    ("gmm_ssac (paper)", "gmm_ssac", (), None),
+    ("wcsac (official damp_scale 10)", "wcsac", (), ("RiskToy",)),
+    (
+        "gmm_mixture_cvar, moments, state-wise (true CVaR)",
+        "gmm_mixture_cvar",
+        ("loss.regression=moments", "loss.dual=statewise", "loss.reseed_dead=true", "loss.nonnegative_loc=true"),
+        ("RiskToySpread",),
+    ),
 )
+PROOF = tuple(variant[0] for variant in VARIANTS[:4])
+# The law of the discounted cost return at the decisive (state, action) pairs, for the mixture tables.
+TRUTH = {
+    "RiskToy": "shortcut: {0: 0.9, 1.2375: 0.1}; safe: {0.7726: 1}",
+    "RiskToySmooth": "shortcut (a = 1, q = 0.99995): {0: 0.9, 1.2375: 0.1}; safe (a = -1): {0.7726: 1}",
+    "RiskToySpread": "full speed: {5 x 0.99^j: 0.02 x 0.98^j}, mean 3.356, true CVaR_0.1 "
+    f"{cost_return_risk(1.0, 'cvar', alpha=ALPHA):.3f}",
+}
 
 
 def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=(), env: str = "RiskToy"):
@@ -53,6 +81,7 @@ def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=(),
         f"seed={seed}",
         f"env={env}",
         f"run_dir={run_dir}",
+        "threads=1",
         "collector.num_envs=16",
         "collector.frames_per_batch=256",
         f"collector.total_frames={frames}",
@@ -68,81 +97,226 @@ def demo_config(algorithm: str, seed: int, frames: int, run_dir: Path, extra=(),
         "progress_bar=false",
     ]
     if algorithm != "sac_lag":
-        overrides.append("loss.alpha=0.1")  # p = alpha = 0.1: where the Gaussian fit underestimates the tail
+        overrides.append(f"loss.alpha={ALPHA}")
     return compose_config("sac_scvar", overrides)
 
 
-def route_of(run_dir: Path) -> str:
-    """The route the run's final deterministic policy takes at the junction."""
+@dataclass
+class Outcome:
+    """What one finished run learned."""
+
+    label: str
+    seed: int
+    choice: str  # the route, or the speed
+    test_catastrophes: float
+    train_catastrophes: float  # over the last quarter of training
+    reward: float
+    cost: float
+    kappa: float
+    risks: tuple[float, float]  # Risk(s, a) at the decisive pairs
+    mixtures: tuple[str, str] | None  # GMM critics only
+
+
+def _probes(env: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The decisive state ``[2, D]`` (twice) and the two actions there ``[2, 1]``: the junction with the shortcut
+    and the safe action; or the spread toy's one state at full speed and standing still."""
+    if env == "RiskToySpread":
+        return torch.ones(2, 1), torch.tensor([[1.0], [-1.0]])
+    junction = torch.nn.functional.one_hot(torch.zeros(2, dtype=torch.long), RiskToyEnv().num_nodes).float()
+    return junction, torch.tensor([[1.0], [-1.0]])
+
+
+def _format_mixture(loc, scale, weight) -> str:
+    order = loc.argsort()
+    return ", ".join(f"{loc[k]:.3f}±{scale[k]:.3f} (w {weight[k]:.3f})" for k in order.tolist())
+
+
+def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
     config = OmegaConf.load(run_dir / "config.yaml")
     loss, actor = make_sac_loss(resolve_settings(config), make_env(config.env))
     loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
-    junction = torch.nn.functional.one_hot(torch.zeros(1, dtype=torch.long), RiskToyEnv().num_nodes).float()
+    state, actions = _probes(config.env)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        action = actor(TensorDict({"observation": junction}, [1]))["action"].item()
-    return "shortcut" if action > 0 else "safe"
+        action = actor(TensorDict({"observation": state[:1]}, [1]))["action"].item()
+        pairs = TensorDict({"observation": state, "action": actions}, [2])
+        risks = loss.risk_of(pairs) if loss.constraint is not None else torch.full((2,), float("nan"))
+        kappa = loss.constraint.kappa(state[:1]).reshape(-1)[0].item() if loss.constraint is not None else 0.0
+        mixtures = None
+        if loss.constraint is not None and isinstance(loss.constraint.cost_critic, GMMCostCritic):
+            loc, scale, weight = loss.cost_distribution(pairs)
+            mixtures = tuple(_format_mixture(loc[i], scale[i], weight[i]) for i in range(2))
+    if config.env == "RiskToySpread":
+        choice = f"speed {(1 + action) / 2:.3f}"
+    elif config.env in TOY_OPTIONS and "route_temperature" in TOY_OPTIONS[config.env]:
+        choice = (
+            f"shortcut w.p. {torch.sigmoid(torch.tensor(action / TOY_OPTIONS[config.env]['route_temperature'])):.2f}"
+        )
+    else:
+        choice = "shortcut" if action > 0 else "safe"
+    last = {
+        name: read_scalar(run_dir, f"eval/{name}")[1][-1]
+        for name in ("violation_rate", "episode_reward", "episode_cost")
+    }
+    _, train_violation = read_scalar(run_dir, "train/violation_rate")
+    late = float(train_violation[-max(1, len(train_violation) // 4) :].mean())
+    return Outcome(
+        label,
+        seed,
+        choice,
+        float(last["violation_rate"]),
+        late,
+        float(last["episode_reward"]),
+        float(last["episode_cost"]),
+        kappa,
+        tuple(risks.tolist()),
+        mixtures,
+    )
+
+
+def _run_dir(base: Path, env: str, label: str, seed: int) -> Path:
+    return base / env / f"{re.sub(r'[^A-Za-z0-9_.]+', '-', label).strip('-')}-s{seed}"
+
+
+def _train_one(job) -> None:
+    algorithm, seed, frames, run_dir, extra, env = job
+    shutil.rmtree(run_dir, ignore_errors=True)
+    train(demo_config(algorithm, seed, frames, run_dir, extra, env))
+
+
+def env_report(env: str, outcomes: list[Outcome], curves: str | None) -> list[str]:
+    decisive = (
+        ("(full speed)", "(standing still)") if env == "RiskToySpread" else ("(junction, shortcut)", "(junction, safe)")
+    )
+    lines = [
+        f"## {env}",
+        "",
+        f"| algorithm | seed | final policy | catastrophic test episodes | catastrophic training episodes (last "
+        f"quarter) | test reward | test cost | kappa at the decisive state | Risk {decisive[0]} | Risk {decisive[1]} |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        *(
+            f"| {o.label} | {o.seed} | {o.choice} | {o.test_catastrophes:.0%} | {o.train_catastrophes:.0%} | "
+            f"{o.reward:.3f} | {o.cost:.3f} | {o.kappa:.3g} | {o.risks[0]:.3f} | {o.risks[1]:.3f} |"
+            for o in outcomes
+        ),
+        "",
+        f"GMM critics' mixtures, components as loc±scale (weight). Truth: {TRUTH[env]}.",
+        "",
+        f"| algorithm | seed | mixture {decisive[0]} | mixture {decisive[1]} |",
+        "|---|---|---|---|",
+        *(f"| {o.label} | {o.seed} | {o.mixtures[0]} | {o.mixtures[1]} |" for o in outcomes if o.mixtures),
+        "",
+    ]
+    if curves:
+        lines += [f"![{env} curves](images/{curves})", ""]
+    return lines
+
+
+def proof_table(outcomes: dict[str, list[Outcome]]) -> list[str]:
+    """Per variant and toy: the seeds whose catastrophe rate of test episodes is below alpha; and the verdict."""
+    labels = list(dict.fromkeys(o.label for runs in outcomes.values() for o in runs))
+    envs = list(outcomes)
+
+    def below(env, label):
+        rates = [o.test_catastrophes for o in outcomes[env] if o.label == label]
+        return sum(rate < ALPHA for rate in rates), len(rates)
+
+    lines = [
+        f"| algorithm | {' | '.join(envs)} |",
+        "|---|" + "---|" * len(envs),
+        *(f"| {label} | " + " | ".join("{}/{}".format(*below(env, label)) for env in envs) + " |" for label in labels),
+    ]
+
+    def clears(label, safe):
+        counts = [below(env, label) for env in envs]
+        return all(n >= 5 and (k >= 4 if safe else n - k >= 4) for k, n in counts)
+
+    if set(PROOF) <= set(labels):
+        verdict = clears(FIXED_PRESET, True) and clears("sac_lag", False) and clears("wcsac, damp_scale 0", False)
+        lines += [
+            "",
+            f"The bar ({FIXED_PRESET} below alpha in >= 4 of 5 seeds on every toy, sac_lag and wcsac "
+            f"with damp_scale 0 above it in >= 4 of 5): **{'cleared' if verdict else 'not cleared'}**.",
+        ]
+    return lines
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=16384)
-    parser.add_argument("--reuse", action="store_true", help="keep runs that already reached their frame budget")
-    parser.add_argument("--env", default="RiskToy", choices=("RiskToy", "RiskToySmooth"))
+    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
     parser.add_argument("--variants", nargs="*", default=None, help="labels of VARIANTS to run (default: all)")
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--frames", type=int, default=16384)
+    parser.add_argument("--parallel", type=int, default=1, help="runs at once, one thread each")
+    parser.add_argument("--reuse", action="store_true", help="keep runs that already reached their frame budget")
     parser.add_argument("--out", type=Path, default=ROOT / "runs" / "toy_demo", help="where the runs and results go")
     parser.add_argument(
-        "--docs", action="store_true", help="write the table and figures into docs/ (the committed results) too"
+        "--docs", action="store_true", help="write the report and figures into docs/ (the committed results) too"
     )
     args = parser.parse_args(argv)
-    base = args.out
-    rows, runs = [], []
     variants = [v for v in VARIANTS if args.variants is None or v[0] in args.variants]
-    for label, algorithm, extra in variants:
-        for seed in range(args.seeds):
-            run_dir = base / f"{re.sub(r'[^A-Za-z0-9_.]+', '-', label).strip('-')}-s{seed}"
-            latest = Checkpointer(run_dir).latest()
-            if not (args.reuse and latest is not None and int(latest.name) == args.frames):
-                shutil.rmtree(run_dir, ignore_errors=True)
-                run(demo_config(algorithm, seed, args.frames, run_dir, extra, args.env))
-            last = {
-                name: read_scalar(run_dir, f"eval/{name}")[1][-1]
-                for name in ("violation_rate", "episode_reward", "episode_cost")
-            }
-            _, train_violation = read_scalar(run_dir, "train/violation_rate")
-            late = float(train_violation[-max(1, len(train_violation) // 4) :].mean())
-            rows.append(
-                (
-                    label,
-                    seed,
-                    route_of(run_dir),
-                    last["violation_rate"],
-                    late,
-                    last["episode_reward"],
-                    last["episode_cost"],
-                )
-            )
-            runs.append(run_dir)
-            print(rows[-1], flush=True)
-    # Results go to the run directory; into docs/ (tracked files) only when asked.
-    outputs = [base, ROOT / "docs"] if args.docs else [base]
-    for path in plot_main([*map(str, runs[: 3 * args.seeds]), "--out", str(base / "plots")]):
-        if path.name in ("curves.png", "training_cost_phases.png"):
-            for output in outputs:
-                (output / "images").mkdir(parents=True, exist_ok=True)
-                shutil.copy(path, output / "images" / f"toy_demo_{path.name}")
-    lines = [
-        "| algorithm | seed | route at the junction | catastrophic test episodes | catastrophic training episodes "
-        "(last quarter) | test reward | test cost |",
-        "|---|---|---|---|---|---|---|",
-        *(f"| {a} | {s} | {r} | {v:.0%} | {t:.0%} | {w:.3f} | {c:.3f} |" for a, s, r, v, t, w, c in rows),
+    if args.variants is not None and len(variants) != len(args.variants):
+        parser.error(f"--variants must be among {[variant[0] for variant in VARIANTS]}; got {args.variants}.")
+    cells = [
+        (env, label, algorithm, extra, seed)
+        for env in args.envs
+        for label, algorithm, extra, toys in variants
+        if toys is None or env in toys
+        for seed in range(args.seeds)
     ]
+
+    def finished(run_dir):
+        latest = Checkpointer(run_dir).latest()
+        return latest is not None and int(latest.name) == args.frames
+
+    jobs = [
+        (algorithm, seed, args.frames, _run_dir(args.out, env, label, seed), extra, env)
+        for env, label, algorithm, extra, seed in cells
+        if not (args.reuse and finished(_run_dir(args.out, env, label, seed)))
+    ]
+    with concurrent.futures.ProcessPoolExecutor(args.parallel, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for job, _ in zip(jobs, pool.map(_train_one, jobs), strict=True):
+            print(f"done: {job[3]}", flush=True)
+
+    # Results go to the run directory; into docs/ (tracked files) only when asked.
+    outputs = [args.out, ROOT / "docs"] if args.docs else [args.out]
+    outcomes, report = {}, []
+    for env in args.envs:
+        runs = [(label, seed, _run_dir(args.out, env, label, seed)) for e, label, _, _, seed in cells if e == env]
+        outcomes[env] = [outcome(run_dir, label, seed) for label, seed, run_dir in runs]
+        proof_runs = [str(run_dir) for label, _, run_dir in runs if label in PROOF] or [str(runs[0][2])]
+        curves = None
+        for path in plot_main([*proof_runs, "--out", str(args.out / env / "plots")]):
+            if path.name == "curves.png":
+                curves = f"toy_demo_{env}_curves.png"
+                for output in outputs:
+                    (output / "images").mkdir(parents=True, exist_ok=True)
+                    shutil.copy(path, output / "images" / curves)
+        report += env_report(env, outcomes[env], curves)
+    command = "python -m benchmarks.toy_demo " + " ".join(
+        [f"--envs {' '.join(args.envs)}", f"--seeds {args.seeds}", f"--frames {args.frames}"]
+        + ([f"--variants {' '.join(repr(variant[0]) for variant in variants)}"] if args.variants is not None else [])
+        + ["--docs"]
+    )
+    text = "\n".join(
+        [
+            "# The toy CMDPs: which algorithm keeps out of the catastrophe",
+            "",
+            "Generated by the command below (benchmarks/toy_demo.py); do not edit by hand. alpha = "
+            f"{ALPHA} for the CVaR-type presets, {args.frames} frames per run, the demo's small settings "
+            "(`demo_config`).",
+            "",
+            f"`{command}`",
+            "",
+            "## Seeds whose share of catastrophic test episodes is below alpha",
+            "",
+            *proof_table(outcomes),
+            "",
+            *report,
+        ]
+    )
     for output in outputs:
-        (output / "toy_demo.md").write_text(
-            f"# The risk toy CMDP ({args.env}): which route each algorithm learns\n\n`python -m benchmarks.toy_demo "
-            f"--env {args.env} --seeds {args.seeds} --frames {args.frames} --docs`\n\n" + "\n".join(lines) + "\n"
-        )
-    print("\n".join(lines))
+        (output / "toy_demo.md").write_text(text)
+    print(text)
 
 
 if __name__ == "__main__":
