@@ -58,7 +58,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
                 break
             out = update(data[indices])
         collector.update_policy_weights_()
-        run.log_batch(data, out)
+        run.log_batch(data, out, None if out is None else loss.diagnostics(data))
         run.evaluate_if_due(actor)
         run.checkpoint_if_due()
     return run.finish(actor)

@@ -49,14 +49,15 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
     )
     for data in run.batches(collector):
         replay_buffer.extend(data.reshape(-1))
-        out = None
+        out = batch = None
         if run.frames > warmup:
             for _ in range(max(1, round(config.optim.utd_ratio * data.numel()))):
                 if run.stop_requested:
                     break
-                out = update(replay_buffer.sample().to(run.device))
+                batch = replay_buffer.sample().to(run.device)
+                out = update(batch)
             collector.update_policy_weights_()
-        run.log_batch(data, out)
+        run.log_batch(data, out, None if batch is None else loss.diagnostics(batch))
         run.evaluate_if_due(actor)
         run.checkpoint_if_due()
     return run.finish(actor)

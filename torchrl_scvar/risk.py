@@ -17,7 +17,6 @@ SCVaR (Eq. 9) is the largest component CVaR. It is *not* an upper bound of the m
 
 from __future__ import annotations
 
-import functools
 import math
 import statistics
 
@@ -59,7 +58,7 @@ def gaussian_cvar_factor(alpha: float | Tensor) -> Tensor:
     return torch.exp(-0.5 * quantile.square()) / math.sqrt(2 * math.pi) / alpha
 
 
-@functools.lru_cache(maxsize=64)
+@torch.compiler.assume_constant_result  # a compiled graph holds the number: no trace into the standard library
 def _gaussian_cvar_factor_of_number(alpha: float) -> float:
     return (
         math.exp(-0.5 * statistics.NormalDist().inv_cdf(1 - alpha) ** 2) / math.sqrt(2 * math.pi) / alpha

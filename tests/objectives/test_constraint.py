@@ -77,7 +77,8 @@ def train(loss, actor, updates=600):
     updater = SoftUpdate(loss, tau=0.05)
     actions = []
     for _ in range(updates):
-        out = loss(bandit_batch(actor=actor))
+        batch = bandit_batch(actor=actor)
+        out = loss(batch)
         optimizer.zero_grad()
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimizer.step()
@@ -85,7 +86,7 @@ def train(loss, actor, updates=600):
         with torch.no_grad():
             actions.append(actor(TensorDict({"observation": torch.zeros(1, 1)}, [1]))["action"].item())
     late = actions[2 * updates // 3 :]
-    return sum(late) / len(late), out
+    return sum(late) / len(late), out.update(loss.diagnostics(batch))
 
 
 @pytest.mark.slow

@@ -49,8 +49,10 @@ def test_a_statewise_actor_penalty_weighs_each_state_with_its_own_kappa():
     assert kappa.std() > 0
     torch.testing.assert_close(metadata["coefficient"], kappa)
     out = loss(batch)
-    assert {"kappa", "kappa_max"} <= set(out.keys()) == set(loss.out_keys)
-    torch.testing.assert_close(out["kappa"], kappa.mean())
+    assert set(out.keys()) == set(loss.out_keys)
+    diagnostics = loss.diagnostics(batch)
+    assert {"kappa", "kappa_max"} <= set(diagnostics.keys())
+    torch.testing.assert_close(diagnostics["kappa"], kappa.mean())
     loss.zero_grad(set_to_none=True)
     out["loss_lagrange"].backward()
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in loss.cost_critic_network_params.values(True, True))

@@ -181,5 +181,8 @@ def test_every_ppo_preset_writes_its_out_keys_and_stores_each_tensor_once(algori
     written = set(loss(data).keys())
     # ClipPPOLoss itself (TorchRL 0.15) writes explained_variance without listing it in its out_keys.
     assert set(loss.out_keys) <= written and written - set(loss.out_keys) <= {"explained_variance"}
+    diagnostics = loss.diagnostics(data)
+    assert set(diagnostics.keys()) == set(loss.constraint.diagnostic_keys if loss.constraint is not None else ())
+    assert all(torch.isfinite(value).all() for value in diagnostics.values())
     storages = [value.untyped_storage().data_ptr() for value in loss.state_dict().values() if value.numel()]
     assert len(storages) == len(set(storages))

@@ -50,8 +50,14 @@ def test_every_preset_produces_every_loss_and_diagnostic(algorithm):
         assert torch.isfinite(out[key]).all(), key
     if algorithm == "sac":
         return
-    assert {"loss_cost_critic", "loss_lagrange", "risk", "kappa", "actor_coefficient"} <= keys
+    assert {"loss_cost_critic", "loss_lagrange", "actor_coefficient"} <= keys
+    diagnostics = loss.diagnostics(make_batch())
+    assert set(diagnostics.keys()) == set(loss.constraint.diagnostic_keys)
+    assert {"risk", "kappa"} <= set(diagnostics.keys())
+    for key in diagnostics.keys():
+        assert torch.isfinite(diagnostics[key]).all(), key
     if ALGORITHMS[algorithm].cost_critic == "gmm":
+        out = diagnostics
         assert out["cost_weight_mean"].shape == (4,) and out["cost_weight_mean"].sum().item() == pytest.approx(
             1, abs=1e-5
         )
@@ -201,7 +207,7 @@ def test_soft_update_reaches_the_cost_critic_target():
 def test_adaptive_risk_level_is_trained_through_scvar():
     loss = make_loss("gmm_adaptive_alpha", threshold=0.0)
     out = loss(make_batch())
-    assert 0 < out["risk_level"].item() < 1
+    assert 0 < loss.diagnostics(make_batch())["risk_level"].item() < 1
     loss.zero_grad(set_to_none=True)
     out["loss_actor"].backward()
     head = loss.actor_network_params["module", "0", "module", "trunk", "head", "weight"]

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase, TensorDictParams
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
@@ -134,9 +134,12 @@ class CostConstraint(nn.Module):
     @property
     def out_keys(self) -> list[str]:
         """The entries :meth:`ConstraintHost.constraint_terms` writes."""
-        keys = ["loss_cost_critic", "loss_lagrange", "risk", "kappa"] + (
-            ["kappa_max", "infeasible_states"] if self.dual == "statewise" else []
-        )
+        return ["loss_cost_critic", "loss_lagrange"]
+
+    @property
+    def diagnostic_keys(self) -> list[str]:
+        """The entries :meth:`diagnostics` writes (:meth:`ConstraintHost.diagnostics`)."""
+        keys = ["risk", "kappa"] + (["kappa_max", "infeasible_states"] if self.dual == "statewise" else [])
         if isinstance(self.cost_critic, GMMCostCritic):
             keys += ["cost_weight_mean", "risk_component_histogram", "dead_components", "dead_cvar_max"]
             keys += ["risk_argmax_dead"]
@@ -191,8 +194,8 @@ class CostConstraint(nn.Module):
                 worst = cvar.argmax(-1, keepdim=True)
                 dead = weight < DEAD_WEIGHT
                 out["cost_weight_mean"] = weight.reshape(-1, weight.shape[-1]).mean(0)
-                counts = torch.bincount(worst.flatten(), minlength=loc.shape[-1])
-                out["risk_component_histogram"] = counts.float() / worst.numel()
+                argmax_share = torch.nn.functional.one_hot(worst.flatten(), loc.shape[-1]).float().mean(0)
+                out["risk_component_histogram"] = argmax_share
                 out["dead_components"] = dead.float().sum(-1).mean()
                 dead_cvar = torch.where(dead, cvar, torch.full_like(cvar, -math.inf)).amax()
                 out["dead_cvar_max"] = torch.where(dead_cvar.isfinite(), dead_cvar, torch.zeros_like(dead_cvar))
@@ -293,7 +296,8 @@ class ConstraintHost:
             raise KeyError(f"the cost critic reads {missing}, missing from the input tensordict.")
         if self._vmap_cost_critic is not None:
             return self._vmap_cost_critic(inputs, params)
-        with params.to_module(self.cost_critic_network):
+        # Detached or target parameters go in as they are: wrapping them as Parameters would break a compiled graph.
+        with params.to_module(self.cost_critic_network, preserve_module_state=False):
             return self.cost_critic_network(inputs)
 
     def cost_critic_prediction(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -367,13 +371,12 @@ class ConstraintHost:
         dual_risk: Tensor | None = None,
         dual_threshold: float | None = None,
         observation: Tensor | None = None,
-        risk_level: Tensor | None = None,
         weights: Tensor | None = None,
     ) -> dict[str, Tensor]:
-        """``loss_cost_critic`` (the kind's regression of ``prediction`` on ``target``), ``loss_lagrange`` (Eq. 22:
-        ``kappa * mean(d - risk)`` on ``dual_risk``, by default ``risk_data``, the risk at the batch's own actions;
-        0 with no gradient to kappa when ``dual_risk`` is empty; for ``dual="statewise"`` kappa(s) at
-        ``observation``, the states of ``dual_risk``) and the diagnostics."""
+        """``loss_cost_critic`` (the kind's regression of ``prediction`` on ``target``) and ``loss_lagrange``
+        (Eq. 22: ``kappa * mean(d - risk)`` on ``dual_risk``, by default ``risk_data``, the risk at the batch's own
+        actions; 0 with no gradient to kappa when ``dual_risk`` is empty; for ``dual="statewise"`` kappa(s) at
+        ``observation``, the states of ``dual_risk``)."""
         constraint = self.constraint
         dual_risk = risk_data if dual_risk is None else dual_risk
         threshold = constraint.threshold if dual_threshold is None else dual_threshold
@@ -381,14 +384,25 @@ class ConstraintHost:
         loss_cost_critic = self._reduce_loss(
             self.cost_critic_loss(tensordict, prediction, target), tensordict=tensordict, weights=weights
         )
-        mixture = constraint.cost_critic.mixture(prediction.detach())
-        return {
-            "loss_cost_critic": loss_cost_critic,
-            "loss_lagrange": loss_lagrange,
-            **constraint.diagnostics(
-                mixture, risk_data, risk_level, None if observation is None else constraint.kappa(observation)
-            ),
-        }
+        return {"loss_cost_critic": loss_cost_critic, "loss_lagrange": loss_lagrange}
+
+    def _risk_level(self, tensordict: TensorDictBase) -> Tensor | None:
+        """The adaptive tail level alpha(s) ``[*batch]`` at the batch's states, where the constraint has one."""
+        return None
+
+    @torch.no_grad()
+    def diagnostics(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """What to log of the constraint at a batch (:meth:`CostConstraint.diagnostics`: mean risk at the batch's
+        own actions, kappa, and for GMM critics the weights, dead components and SCVaR's arg-max): empty without a
+        constraint. Apart from ``forward`` so that only the updates that are logged pay for it, and so that a
+        compiled update holds no logging."""
+        if self.constraint is None:
+            return TensorDict({}, [])
+        mixture = self.cost_distribution(tensordict)
+        risk_level = self._risk_level(tensordict)
+        risk = self.constraint.risk(*mixture, alpha=risk_level)
+        kappa = self.constraint.kappa(self._dual_observation(tensordict))
+        return TensorDict(self.constraint.diagnostics(mixture, risk, risk_level, kappa), [])
 
 
 def _read_cost(tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Size) -> Tensor:

@@ -29,11 +29,11 @@ class SafeSACLoss(ConstraintHost, SACLoss):
     :class:`torchrl.objectives.SACLoss`.
 
     Output (``out_keys``): SAC's ``loss_actor``, ``loss_qvalue``, ``loss_alpha``, ``alpha``, ``entropy``, and with
-    a constraint ``loss_cost_critic``, ``loss_lagrange``, ``risk`` (mean over the batch's own actions), ``kappa``,
-    ``actor_coefficient``, for GMM critics ``cost_weight_mean`` and ``risk_component_histogram`` ``[K]``, and for
-    an adaptive risk level ``risk_level``. Every ``loss_*`` term reaches only its own parameters, so their sum can
-    be minimised in one backward pass with one optimizer (or one per group, with their own learning rates). One
-    ``SoftUpdate(loss)`` updates the reward critics' and the cost critic's targets.
+    a constraint ``loss_cost_critic``, ``loss_lagrange`` and ``actor_coefficient``; what to log of the constraint
+    (risk, kappa, the mixture's weights, ...) comes from :meth:`diagnostics`, on the updates that are logged.
+    Every ``loss_*`` term reaches only its own parameters, so their sum can be minimised in one backward pass with
+    one optimizer (or one per group, with their own learning rates). One ``SoftUpdate(loss)`` updates the reward
+    critics' and the cost critic's targets.
 
     Args:
         actor_network, qvalue_network: as for :class:`~torchrl.objectives.SACLoss`.
@@ -117,8 +117,14 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             "risk_data": risk_data,
             "risk_policy": risk_policy.detach(),
             "coefficient": coefficient,
-            "risk_level": risk_level,
         }
+
+    def _risk_level(self, tensordict: TensorDictBase) -> Tensor | None:
+        if not self.constraint.adaptive_risk_level:
+            return None
+        actor_input = tensordict.select(*self.actor_network.in_keys, strict=False).copy()
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            return self.actor_network(actor_input).get(self.tensor_keys.risk_level)
 
     def qvalue_v2_loss(self, tensordict: TensorDictBase) -> tuple[Tensor, dict[str, Tensor]]:
         """SACLoss's Q loss; with a constraint its metadata also holds ``next_action``, the a' ~ pi(s') that SAC's
@@ -158,13 +164,11 @@ class SafeSACLoss(ConstraintHost, SACLoss):
 
         critic_batch = tensordict.copy()
         critic_batch.set(("next", self.tensor_keys.action), value_metadata["next_action"])
-        risk_level = actor_metadata["risk_level"]
         terms = self.constraint_terms(
             critic_batch,
             prediction,
             self.cost_critic_target(critic_batch, prediction),
             actor_metadata["risk_data"],
-            risk_level=None if risk_level is None else risk_level.detach(),
             weights=weights,
             **self._dual_inputs(tensordict, actor_metadata["risk_policy"]),
         )

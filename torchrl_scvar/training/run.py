@@ -256,16 +256,20 @@ class Run:
     def log(self, prefix: str, values: Mapping) -> None:
         log_scalars(self.logger, prefix, values, self.frames)
 
-    def log_batch(self, data: TensorDictBase, out: TensorDictBase | None) -> None:
-        """Log the batch's episodes, the last update's losses and diagnostics, the rates of the current phase
-        (:class:`~torchrl_scvar.training.common.TrainingClock`) and the update count; refresh the progress bar."""
-        if out is not None:
-            self.log("loss", out.detach())
+    def log_batch(
+        self, data: TensorDictBase, out: TensorDictBase | None, diagnostics: TensorDictBase | None = None
+    ) -> None:
+        """Log the batch's episodes, the last update's losses (``out``) and the loss's ``diagnostics`` (both under
+        ``loss/``), the rates of the current phase (:class:`~torchrl_scvar.training.common.TrainingClock`) and the
+        update count; refresh the progress bar."""
+        for values in (out, diagnostics):
+            if values is not None:
+                self.log("loss", values.detach())
         statistics = episode_statistics(data, self.settings.cost_limit)
         self.log("train", statistics)
         rates = self._clock.tick(self.frames, self.updates)
         self.log("train", {**rates, "updates": self.updates})
-        kappa = out.get("kappa", None) if out is not None else None
+        kappa = diagnostics.get("kappa", None) if diagnostics is not None else None
         self._progress.update(
             data.numel(),
             self._clock.phase(self.frames),
