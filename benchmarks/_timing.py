@@ -88,26 +88,23 @@ def random_transitions(
     )
 
 
-def make_sac_update(
+def make_bench_loss(
     algorithm: str,
     device: torch.device,
-    batch_size: int = 256,
     observation_dim: int = 11,
     action_dim: int = 3,
     hidden=(256, 256),
     **loss_kwargs,
 ):
-    """One full update of a preset (loss, backward, Adam step, soft target update) on a fixed random batch, as a
-    closure. Hopper-sized by default (11-dim observations, 3-dim actions)."""
+    """A preset's SAC-family loss, Hopper-sized by default (11-dim observations, 3-dim actions, 256x256)."""
     from torchrl.data import Bounded
-    from torchrl.objectives import SoftUpdate
 
     from torchrl_scvar.modules import make_actor, make_qvalue
     from torchrl_scvar.objectives import ALGORITHMS, ConstraintOptions, make_safe_sac_loss
 
     spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
     actor = make_actor(observation_dim, spec, hidden, risk_level_head=ALGORITHMS[algorithm].adaptive_risk_level)
-    loss = make_safe_sac_loss(
+    return make_safe_sac_loss(
         algorithm,
         actor,
         make_qvalue(observation_dim, action_dim, hidden),
@@ -116,15 +113,41 @@ def make_sac_update(
         threshold=2.5,
         options=ConstraintOptions(hidden=hidden, **loss_kwargs),
     ).to(device)
-    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
+
+
+def make_sac_update(
+    algorithm: str,
+    device: torch.device,
+    batch_size: int = 256,
+    observation_dim: int = 11,
+    action_dim: int = 3,
+    hidden=(256, 256),
+    compile_mode: str | None = None,
+    cudagraphs: bool = False,
+    **loss_kwargs,
+):
+    """One full update of a preset (loss, backward, Adam step, soft target update) on a fixed random batch, as a
+    closure; compiled with ``torch.compile(mode=compile_mode)`` when given, and captured in a ``CudaGraphModule``
+    with ``cudagraphs`` (CUDA), as TorchRL's sota-implementations do."""
+    from torchrl.objectives import SoftUpdate
+
+    loss = make_bench_loss(algorithm, device, observation_dim, action_dim, hidden, **loss_kwargs)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4, capturable=cudagraphs)
     updater = SoftUpdate(loss, tau=0.005)
     batch = random_transitions(batch_size, observation_dim, action_dim, device)
 
-    def update() -> None:
+    def update():
         out = loss(batch.clone(False))
         optimizer.zero_grad(set_to_none=True)
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimizer.step()
         updater.step()
+        return out.detach()
 
+    if compile_mode is not None:
+        update = torch.compile(update, mode=compile_mode)
+    if cudagraphs:
+        from tensordict.nn import CudaGraphModule
+
+        update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
     return update

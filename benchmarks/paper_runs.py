@@ -73,13 +73,14 @@ class Grid:
 
 def _task_cells(env: str, frames: int, seeds=(0, 1, 2)) -> list[Cell]:
     # Per-step settings of the paper's Table 1 (the recipe's defaults); WC-SAC at alpha 0.1 as the paper runs it,
-    # GMM-SSAC at the paper's alpha 0.5.
+    # GMM-SSAC at the paper's alpha 0.5, and our fixed preset beside it.
     rows = [
         ("sac", (), ""),
         ("sac_lag", (), ""),
         ("wcsac", ("loss.alpha=0.1",), "wcsac-a0.1"),
         ("cal", (), ""),
         ("gmm_ssac", ("loss.alpha=0.5",), "gmm_ssac-a0.5"),
+        ("gmm_ssac_plus", (), ""),  # ours (docs/losses.md), at its preset's alpha 0.5
     ]
     checkpoints = (f"checkpoint.interval_frames={min(frames, 20_000)}", f"eval.interval_frames={min(frames, 10_000)}")
     return [

@@ -18,7 +18,7 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.training import Run, exit_on_config_error
-from torchrl_scvar.training.factories import make_collector, make_optimizer, make_ppo_loss
+from torchrl_scvar.training.factories import compile_update, make_collector, make_optimizer, make_ppo_loss
 
 
 def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
@@ -45,8 +45,9 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
         optimizer.step()
         if target_updater is not None:
             target_updater.step()
-        run.updates += 1
-        return out
+        return out.detach()
+
+    update = compile_update(config, update)
 
     collector = make_collector(config, actor, total_frames=run.frames_left)
     for data in run.batches(collector):
@@ -57,6 +58,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
             if run.stop_requested:
                 break
             out = update(data[indices])
+            run.updates += 1
         collector.update_policy_weights_()
         run.log_batch(data, out, None if out is None else loss.diagnostics(data))
         run.evaluate_if_due(actor)

@@ -16,7 +16,13 @@ from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.training import Run, exit_on_config_error
-from torchrl_scvar.training.factories import make_collector, make_optimizer, make_replay_buffer, make_sac_loss
+from torchrl_scvar.training.factories import (
+    compile_update,
+    make_collector,
+    make_optimizer,
+    make_replay_buffer,
+    make_sac_loss,
+)
 
 
 def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
@@ -40,8 +46,9 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
         sum(value for key, value in out.items() if key.startswith("loss_")).backward()
         optimizer.step()
         target_updater.step()
-        run.updates += 1
-        return out
+        return out.detach()
+
+    update = compile_update(config, update)
 
     warmup = config.collector.init_random_frames
     collector = make_collector(
@@ -56,6 +63,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
                     break
                 batch = replay_buffer.sample().to(run.device)
                 out = update(batch)
+                run.updates += 1
             collector.update_policy_weights_()
         run.log_batch(data, out, None if batch is None else loss.diagnostics(batch))
         run.evaluate_if_due(actor)

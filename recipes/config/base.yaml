@@ -16,6 +16,11 @@ resume: null               # a run directory to continue
 progress_bar: true
 threads: null              # torch intra-op threads; null: torch's default (one per core). Use 1 when other work shares the cores (docs/benchmarks.md)
 
+compile:                   # as TorchRL's sota-implementations; measured on CPU: no faster than eager (docs/benchmarks.md)
+  compile: false           # torch.compile the update (loss, backward, optimizer step, target update)
+  mode: null               # torch.compile's mode: default, reduce-overhead, max-autotune, max-autotune-no-cudagraphs; null: torch's default
+  cudagraphs: false        # CUDA only: capture the (compiled) update in a tensordict CudaGraphModule
+
 network:
   hidden_size: 256
   hidden_layers: 2

@@ -161,6 +161,9 @@ def test_a_stop_during_the_updates_logs_and_checkpoints_the_batch_it_counted(tmp
         (["collector.backend=glo"], "collector.backend='glo' is not one of ['gloo', 'nccl']"),
         (["replay_buffer.storage=memmmap"], "replay_buffer.storage='memmmap' is not one of ['memmap', 'memory']"),
         (["device=gpu"], "device='gpu' is not one of ['cpu', 'cuda', 'cuda:<index>']"),
+        (["compile.mode=fast"], "compile.mode='fast' is not one of ['default', 'max-autotune', "),
+        (["compile.compile=yes"], "compile.compile='yes' must be true or false"),
+        (["compile.cudagraphs=true"], "compile.cudagraphs=true needs device=cuda"),
     ],
 )
 def test_bad_values_get_one_clear_line_before_any_directory_is_made(tmp_path, overrides, expected):

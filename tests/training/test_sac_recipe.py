@@ -35,6 +35,51 @@ def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
     assert (tmp_path / "run" / "checkpoints" / "latest").read_text() == f"{256:012d}"
 
 
+@pytest.mark.slow
+def test_a_compiled_update_matches_the_eager_one():
+    import torch._inductor.config
+
+    from benchmarks._timing import make_bench_loss, random_transitions
+    from torchrl_scvar.training.factories import compile_update
+
+    def update_of(compiled):
+        torch.manual_seed(0)
+        loss = make_bench_loss("gmm_ssac", torch.device("cpu"), hidden=(32, 32), num_samples=64)
+        optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3)
+        batch = random_transitions(64, 11, 3, torch.device("cpu"))
+
+        def update(batch):
+            out = loss(batch)
+            optimizer.zero_grad(set_to_none=True)
+            sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+            optimizer.step()
+            return out.detach()
+
+        config = {"compile": {"compile": compiled, "mode": None, "cudagraphs": False}}
+        wrapped = compile_update(config, update)
+        assert (wrapped is update) != compiled
+        return loss, batch, wrapped
+
+    (eager_loss, batch, eager), (compiled_loss, _, compiled) = update_of(False), update_of(True)
+    # Compiled code draws its own random numbers unless told to fall back to eager's generator.
+    with torch._inductor.config.patch(fallback_random=True):
+        for _ in range(2):
+            torch.manual_seed(1)
+            expected = eager(batch.clone())
+            torch.manual_seed(1)
+            out = compiled(batch.clone())
+            for key in expected.keys():
+                torch.testing.assert_close(out[key], expected[key], rtol=1e-4, atol=1e-5, msg=key)
+    for (name, value), (_, other) in zip(eager_loss.named_parameters(), compiled_loss.named_parameters(), strict=True):
+        torch.testing.assert_close(other, value, rtol=1e-4, atol=1e-5, msg=name)
+
+
+@pytest.mark.slow
+def test_the_recipe_trains_with_a_compiled_update(tmp_path):
+    summary = run(toy_config(tmp_path / "run", "algorithm=gmm_ssac", "compile.compile=true"))
+    assert summary["frames"] == 256 and summary["updates"] == 3 * 16
+
+
 def test_gmm_ssac_trains_on_batched_hopper_copies(tmp_path):
     summary = run(toy_config(tmp_path / "run", "env=HopperVelocity", "collector.num_envs=4", "eval.episodes=1"))
     assert summary["frames"] == 256

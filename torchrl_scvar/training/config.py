@@ -68,8 +68,10 @@ COMMON_NUMBERS = {
     "network.hidden_size": Number(1, integer=True),
     "network.hidden_layers": Number(1, integer=True),
 }
-# Named choices whose null means the preset's value.
-PRESET_CHOICES = ("loss.regression", "loss.dual")
+# Named choices whose null means the preset's value (or, for compile.mode, torch's default).
+NULLABLE_CHOICES = ("loss.regression", "loss.dual", "compile.mode")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
 COMMON_CHOICES = {
     "env": ENVS,
     "collector.kind": COLLECTORS,
@@ -77,6 +79,7 @@ COMMON_CHOICES = {
     "collector.launcher": ("mp", "submitit"),
     "logger.backend": LOGGERS,
     "loss.regression": REGRESSIONS,
+    "compile.mode": COMPILE_MODES,
 }
 
 
@@ -135,13 +138,18 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
     problems = []
     for key, accepted in {"algorithm": recipe.algorithms, **COMMON_CHOICES, **recipe.choices}.items():
         value = _get(config, key)
-        if value is None and key in PRESET_CHOICES:
+        if value is None and key in NULLABLE_CHOICES:
             continue
         if value not in accepted:
             problems.append(f"{key}={value!r} is not one of {sorted(accepted)}")
     for key in ("device", "env_device"):
         problem = _device_problem(key, _get(config, key))
         problems += [problem] if problem else []
+    for key in SWITCHES:
+        if not isinstance(_get(config, key), bool):
+            problems.append(f"{key}={_get(config, key)!r} must be true or false")
+    if _get(config, "compile.cudagraphs") is True and not str(_get(config, "device")).startswith("cuda"):
+        problems.append("compile.cudagraphs=true needs device=cuda (CUDA graphs capture GPU work)")
     for key in _get(config, "optim.lr"):
         problem = Number(0, open_low=True).problem(f"optim.lr.{key}", _get(config, f"optim.lr.{key}"))
         problems += [problem] if problem else []

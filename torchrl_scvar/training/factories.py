@@ -112,8 +112,23 @@ def make_optimizer(config: Mapping, loss: SafeSACLoss | SafePPOLoss) -> torch.op
             {"params": params, "lr": lr[name], "name": name}
             for name, params in ((name, _parameters(group)) for name, group in groups.items())
             if params
-        ]
+        ],
+        capturable=config["compile"]["cudagraphs"],  # a CUDA graph replays the step with its state on the GPU
     )
+
+
+def compile_update(config: Mapping, update: Callable) -> Callable:
+    """``update`` as the ``compile`` section asks: eager (the default), ``torch.compile(update, mode=...)``, and
+    captured in a :class:`~tensordict.nn.CudaGraphModule` with ``cudagraphs`` (CUDA), as in TorchRL's
+    sota-implementations. The update must return what it computed (no side effects beyond the parameters')."""
+    options = config["compile"]
+    if options["compile"]:
+        update = torch.compile(update, mode=options["mode"])
+    if options["cudagraphs"]:
+        from tensordict.nn import CudaGraphModule
+
+        update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
+    return update
 
 
 def _parameters(group) -> list:
