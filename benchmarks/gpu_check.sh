@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The device check of a session lent a GPU (the device tool; never needed by CI): per-update ratios of the SAC
-# presets and the Bellman-EM target on CUDA, eager, in one short run (about 3 minutes on an H100).
+# presets and the Bellman-EM target on CUDA, eager, then eager / compiled / compiled + CUDA graphs for sac_lag and
+# gmm_ssac, in one short run (about 3 minutes eager, plus compile times, on an H100).
 #   run: bash benchmarks/gpu_check.sh     (on the device machine, from the repository root; writes to $OUT if set)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,4 +12,6 @@ python -m pip install --quiet -c constraints.txt -e . hydra-core tqdm matplotlib
   python -m benchmarks.bench_losses --device cuda --rounds 20
   python -m benchmarks.bench_bellman_em --device cuda
   python -m benchmarks.bench_ppo --device cuda --rounds 10
+  python -m benchmarks.bench_compile --device cuda --algorithms sac_lag gmm_ssac --rounds 10
+  python -m benchmarks.bench_compile --device cuda --algorithms sac_lag gmm_ssac --rounds 10 --cudagraphs
 } 2>&1 | tee "$out/gpu_check.txt"
