@@ -12,6 +12,9 @@ loss:
   entropy_coeff: 0.0
   critic_coeff: 0.5
   dual_signal: states      # states (Risk(s) <= d at every state), initial (start states) or episode_cost (OmniSafe's PPO-Lag)
+  dual: null               # null: the preset's (batch: one kappa from dual_signal); statewise: kappa(s) per state (needs dual_signal=states)
+  dual_cap: 100.0          # statewise: the largest kappa(s)
+  dual_warmup: 128         # statewise: updates without a dual step
 
 collector:
   frames_per_batch: 2048

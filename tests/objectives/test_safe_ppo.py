@@ -186,3 +186,37 @@ def test_every_ppo_preset_writes_its_out_keys_and_stores_each_tensor_once(algori
     assert all(torch.isfinite(value).all() for value in diagnostics.values())
     storages = [value.untyped_storage().data_ptr() for value in loss.state_dict().values() if value.numel()]
     assert len(storages) == len(set(storages))
+
+
+def test_a_statewise_dual_weighs_each_cost_advantage_with_its_own_kappa_and_learns_state_by_state():
+    loss = make_loss("gmm_sppo", dual="statewise", dual_warmup=0, threshold=0.0)
+    network = loss.constraint.lagrange.network
+    with torch.no_grad():
+        network[-1].weight.normal_()  # kappa(s) now differs from state to state
+    reference = reference_ppo(loss)
+    data = loss.compute_advantages(collected_batch(loss.actor_network)).reshape(-1)
+    kappa = loss.constraint.kappa(data["observation"]).detach().unsqueeze(-1)
+    assert kappa.std() > 0
+    penalised = data.clone()
+    penalised["advantage"] = (data["advantage"] - kappa * data["cost_advantage"]) / (1 + kappa)
+    torch.manual_seed(1)
+    out = loss(data)
+    torch.manual_seed(1)
+    torch.testing.assert_close(out["loss_objective"], reference(penalised)["loss_objective"])
+    # Every state's risk is above d = 0: each kappa(s) rises, and only the multiplier network gets gradient.
+    loss.zero_grad(set_to_none=True)
+    out["loss_lagrange"].backward()
+    assert {name for name, p in loss.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0} == {
+        f"constraint.lagrange.{name}" for name, _ in loss.constraint.lagrange.named_parameters()
+    }
+    optimizer = torch.optim.Adam(loss.constraint.lagrange.parameters(), lr=0.05)
+    for _ in range(20):
+        optimizer.zero_grad()
+        loss(data)["loss_lagrange"].backward()
+        optimizer.step()
+    assert (loss.constraint.kappa(data["observation"]).detach().unsqueeze(-1) > kappa).all()
+
+
+def test_a_statewise_dual_needs_the_states_signal():
+    with pytest.raises(ValueError, match="needs dual_signal='states'"):
+        make_loss("gmm_sppo", dual="statewise", dual_signal="initial")

@@ -47,3 +47,15 @@ def test_ppo_recipe_rejects_a_misspelt_dual_signal_before_any_directory_is_made(
     ):
         run(toy_config(tmp_path / "run", "loss.dual_signal=state", recipe="ppo_scvar"))
     assert not (tmp_path / "run").exists()
+
+
+def test_gmm_sppo_trains_with_a_statewise_dual(tmp_path):
+    run(toy_config(tmp_path / "run", "algorithm=gmm_sppo", "loss.dual=statewise", recipe="ppo_scvar"))
+    _, kappa_max = read_scalar(tmp_path / "run", "loss/kappa_max")
+    assert len(kappa_max) and (kappa_max >= 0).all()
+
+
+def test_a_statewise_dual_with_another_signal_is_refused_before_any_directory_is_made(tmp_path):
+    with pytest.raises(ConfigError, match="loss.dual=statewise needs loss.dual_signal=states"):
+        run(toy_config(tmp_path / "run", "loss.dual=statewise", "loss.dual_signal=initial", recipe="ppo_scvar"))
+    assert not (tmp_path / "run").exists()

@@ -442,7 +442,13 @@ def make_safe_ppo_loss(
     if algorithm not in PPO_ALGORITHMS:
         raise ValueError(f"unknown PPO algorithm {algorithm!r}; known: {sorted(PPO_ALGORITHMS)}.")
     constraint = make_constraint(
-        algorithm, observation_dim, threshold, gamma=gamma, options=options, in_keys=("observation",)
+        algorithm,
+        observation_dim,
+        threshold,
+        gamma=gamma,
+        options=options,
+        in_keys=("observation",),
+        observation_dim=observation_dim,
     )
     loss = SafePPOLoss(
         actor_network,

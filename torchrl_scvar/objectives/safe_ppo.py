@@ -9,7 +9,9 @@ size does not grow with kappa), and kappa >= 0 learns from ``kappa * (d - risk)`
 ``dual_signal``:
 
 - ``"states"`` (default): the mean risk of the batch's states, the per-step formulation Risk(s) <= d of the SAC
-  variants (Eq. 18-19);
+  variants (Eq. 18-19); with a constraint whose ``dual="statewise"``, a multiplier kappa(s) per state instead
+  (trained on ``kappa(s) (d - Risk(s))`` state by state, and weighing each sample's cost advantage with its own
+  kappa(s), as the SAC family's state-wise dual);
 - ``"initial"``: the mean risk of the batch's first states (``is_init``), a constraint on the start-state
   distribution only;
 - ``"episode_cost"``: the mean undiscounted cost of the episodes that end in the batch against D (OmniSafe's
@@ -95,10 +97,15 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
         super().__init__(actor_network, critic_network, **kwargs)
         self.dual_signal, self.cost_limit, self.gae_lambda = dual_signal, cost_limit, gae_lambda
         self._register_constraint(constraint)
-        if constraint is not None and constraint.dual != "batch":
+        if constraint is not None and constraint.dual not in ("batch", "statewise"):
             raise ValueError(
-                f"SafePPOLoss's dual is chosen with dual_signal ({DUAL_SIGNALS}); the constraint's dual must be "
-                f"'batch', not {constraint.dual!r}."
+                f"SafePPOLoss's dual is chosen with dual_signal ({DUAL_SIGNALS}) for one kappa, or is 'statewise'; "
+                f"the constraint's dual must be 'batch' or 'statewise', not {constraint.dual!r}."
+            )
+        if constraint is not None and constraint.dual == "statewise" and dual_signal != "states":
+            raise ValueError(
+                f"a state-wise dual learns kappa(s) from the risk of each state: it needs dual_signal='states', "
+                f"not {dual_signal!r}."
             )
         if constraint is not None and self.tensor_keys.action in self.cost_critic_network.in_keys:
             raise ValueError("SafePPOLoss's cost critic is over states: build it with in_keys=['observation'].")
@@ -160,7 +167,10 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
                 "no cost advantage or cost-critic target in the batch: call loss.compute_advantages(batch) before "
                 "the epochs."
             )
-        kappa = constraint.lagrange().detach()
+        observation = self._dual_observation(tensordict)
+        # One kappa, or kappa(s) [*batch] per state (dual="statewise"), beside the advantages [*batch, 1].
+        kappa = constraint.kappa(observation).detach()
+        kappa = kappa.unsqueeze(-1) if observation is not None else kappa
         penalised = tensordict.clone(False)
         advantage = tensordict.get(self.tensor_keys.advantage) - kappa * tensordict.get(self.tensor_keys.cost_advantage)
         penalised.set(self.tensor_keys.advantage, advantage / (1 + kappa))
@@ -179,5 +189,6 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
                 risk,
                 dual_risk=self._dual_risk(tensordict, risk),
                 dual_threshold=self.cost_limit if self.dual_signal == "episode_cost" else None,
+                observation=observation,
             )
         )

@@ -117,8 +117,10 @@ RECIPES = {
             "optim.minibatch_size": Number(1, integer=True),
             "optim.max_grad_norm": Number(0, open_low=True),
             "optim.target_update_tau": Number(0, 1, open_low=True),
+            "loss.dual_cap": Number(0, open_low=True),
+            "loss.dual_warmup": Number(0, integer=True),
         },
-        {"loss.dual_signal": DUAL_SIGNALS},
+        {"loss.dual_signal": DUAL_SIGNALS, "loss.dual": ("batch", "statewise")},
     ),
 }
 
@@ -148,6 +150,9 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
     for key in SWITCHES:
         if not isinstance(_get(config, key), bool):
             problems.append(f"{key}={_get(config, key)!r} must be true or false")
+    loss = _get(config, "loss")
+    if loss.get("dual") == "statewise" and loss.get("dual_signal", "states") != "states":
+        problems.append(f"loss.dual=statewise needs loss.dual_signal=states (got {loss['dual_signal']!r})")
     if _get(config, "compile.cudagraphs") is True and not str(_get(config, "device")).startswith("cuda"):
         problems.append("compile.cudagraphs=true needs device=cuda (CUDA graphs capture GPU work)")
     for key in _get(config, "optim.lr"):
