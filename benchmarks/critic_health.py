@@ -24,7 +24,7 @@ import numpy as np
 from recipes import compose_config
 from recipes.sac_scvar import train
 from torchrl_scvar.training.checkpoint import Checkpointer
-from torchrl_scvar.training.plot import read_scalar
+from torchrl_scvar.training.plot import pyplot, read_scalar, save_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESETS = ("gmm_ssac", "gmm_ssac_plus")
@@ -64,11 +64,7 @@ def series(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def plot(runs: dict[str, Path], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     figure, axes = plt.subplots(2, 3, figsize=(14, 6.5))
     data = {preset: series(run_dir) for preset, run_dir in runs.items()}
     for axis, preset in zip(axes[0, :2], runs, strict=True):
@@ -93,10 +89,7 @@ def plot(runs: dict[str, Path], path: Path) -> None:
             axis.axhline(2.5, color="k", linestyle=":", linewidth=1)
         axis.legend(fontsize=7)
     figure.suptitle("HopperVelocity, the paper's per-step settings, seed 0: the GMM critic's health")
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=80)
-    plt.close(figure)
+    save_figure(figure, path, dpi=80)
 
 
 def main(argv=None) -> None:

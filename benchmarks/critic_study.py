@@ -47,6 +47,7 @@ from torchrl_scvar.mixture import mixture_cdf, wasserstein1_to_samples
 from torchrl_scvar.modules import make_actor, make_qvalue
 from torchrl_scvar.objectives import ConstraintOptions, discounted_threshold, make_safe_sac_loss
 from torchrl_scvar.risk import mixture_cvar
+from torchrl_scvar.training.plot import pyplot, save_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 GAMMA, ALPHA, HIDDEN = 0.99, 0.1, (64, 64)
@@ -185,11 +186,7 @@ def evaluate(loss, task: Task, truths: dict[str, torch.Tensor], threshold: float
 
 
 def plot(env: str, truths, results, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     shown = ["GMM K=4 beta=0.6 parameters allocate", "GMM K=4 beta=0.6 moments allocate", "Gaussian (WC-SAC)"]
     pairs = list(truths)
     figure, axes = plt.subplots(1, len(pairs), figsize=(5.5 * len(pairs), 3.6), squeeze=False)
@@ -209,10 +206,7 @@ def plot(env: str, truths, results, path: Path) -> None:
         axis.set(title=f"{env}: {name}", xlabel="discounted cost return", ylabel="density")
         axis.set_yscale("symlog", linthresh=0.1)
         axis.legend(fontsize=7)
-    figure.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=90)
-    plt.close(figure)
+    save_figure(figure, path, dpi=90)
 
 
 def main(argv=None) -> None:

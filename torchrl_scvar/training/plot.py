@@ -18,13 +18,23 @@ from omegaconf import OmegaConf
 __all__ = ["pairs_along_episode", "plot_cost_distributions", "plot_curves", "plot_training_cost_phases", "read_scalar"]
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def save_figure(figure, path: Path, dpi: int = 110) -> Path:
+    """Lay out, write (making its folder) and close ``figure``; returns ``path``."""
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=dpi)
+    pyplot().close(figure)
+    return path
 
 
 def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -55,7 +65,7 @@ def _cost_limit(config) -> float:
 def plot_curves(run_dirs, out: Path) -> Path:
     """Per env (a row of panels), the mean and min-max band over seeds of the evaluation reward and cost of each
     algorithm, the env's cost limit dashed."""
-    plt = _pyplot()
+    plt = pyplot()
     groups = _runs_by_env(run_dirs)
     figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
@@ -81,17 +91,13 @@ def plot_curves(run_dirs, out: Path) -> Path:
         row[1].set(title=f"{env}: test episode cost", xlabel="frames", ylabel="episode cost")
         for axis in row:
             axis.legend(fontsize=8)
-    path = out / "curves.png"
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return save_figure(figure, out / "curves.png")
 
 
 def plot_training_cost_phases(run_dirs, out: Path) -> Path:
     """Per env (one panel each), boxplots of the training episodes' cost in four equal phases of the run, per
     algorithm, the env's cost limit dashed."""
-    plt = _pyplot()
+    plt = pyplot()
     groups = _runs_by_env(run_dirs)
     widest = max(len(algorithms) for algorithms in groups.values())
     figure, axes = plt.subplots(len(groups), 1, figsize=(max(6, 2.2 * widest), 4 * len(groups)), squeeze=False)
@@ -116,11 +122,7 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
         axis.axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         axis.legend(fontsize=8)
         axis.set(title=f"{env}: training episode cost over four phases", ylabel="episode cost")
-    path = out / "training_cost_phases.png"
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return save_figure(figure, out / "training_cost_phases.png")
 
 
 def pairs_along_episode(episode, pairs: int):
@@ -163,7 +165,7 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
         loc, scale, weight = loss.cost_distribution(chosen)
         level = getattr(constraint.risk, "alpha", None) or 1.0
         risk = scvar(loc, scale, weight, level)
-    plt = _pyplot()
+    plt = pyplot()
     figure, axes = plt.subplots(1, pairs, figsize=(3.6 * pairs, 3.2), squeeze=False)
     grid = np.linspace(
         float((loc - 4 * scale).min()), float(max((loc + 4 * scale).max(), constraint.threshold * 1.2)), 400
@@ -183,11 +185,7 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
         )
         axis.legend(fontsize=6)
     figure.suptitle(f"{config.algorithm} on {config.env}: predicted cost distributions")
-    path = out / f"cost_distributions_{run_dir.name}.png"
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
-    return path
+    return save_figure(figure, out / f"cost_distributions_{run_dir.name}.png")
 
 
 def main(argv=None) -> list[Path]:
