@@ -37,8 +37,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from recipes import compose_config
 from recipes.sac_scvar import train
 from torchrl_scvar.envs import RiskToyEnv, make_env
-from torchrl_scvar.envs.make import TOY_OPTIONS
-from torchrl_scvar.envs.spread_toy import cost_return_risk
+from torchrl_scvar.envs.make import TOY_OPTIONS, env_info
+from torchrl_scvar.envs.spread_toy import SpreadRiskToyEnv, cost_return_risk
 from torchrl_scvar.objectives.cost_critics import GMMCostCritic
 from torchrl_scvar.training.checkpoint import Checkpointer
 from torchrl_scvar.training.config import resolve_settings
@@ -108,7 +108,8 @@ class Outcome:
     label: str
     seed: int
     choice: str  # the route, or the speed
-    test_catastrophes: float
+    catastrophe_probability: float  # of an episode of the final deterministic policy, exact
+    test_catastrophes: float  # measured on the last evaluation's episodes
     train_catastrophes: float  # over the last quarter of training
     reward: float
     cost: float
@@ -124,6 +125,18 @@ def _probes(env: str) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.ones(2, 1), torch.tensor([[1.0], [-1.0]])
     junction = torch.nn.functional.one_hot(torch.zeros(2, dtype=torch.long), RiskToyEnv().num_nodes).float()
     return junction, torch.tensor([[1.0], [-1.0]])
+
+
+def catastrophe_probability(env: str, action: float) -> float:
+    """The probability that an episode of the deterministic policy taking ``action`` at the decisive state ends in
+    the catastrophe: ``p`` on the shortcut (``p sigmoid(a / tau)`` on the smooth toy), ``1 - (1 - p u)^T`` at the
+    speed u of the spread toy."""
+    if env == "RiskToySpread":
+        speed = (1 + action) / 2
+        return 1 - (1 - SpreadRiskToyEnv().crash_probability * speed) ** env_info(env).horizon
+    temperature = TOY_OPTIONS[env].get("route_temperature")
+    shortcut = float(action > 0) if temperature is None else float(torch.sigmoid(torch.tensor(action / temperature)))
+    return RiskToyEnv().catastrophe_probability * shortcut
 
 
 def _format_mixture(loc, scale, weight) -> str:
@@ -163,6 +176,7 @@ def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
         label,
         seed,
         choice,
+        catastrophe_probability(config.env, action),
         float(last["violation_rate"]),
         late,
         float(last["episode_reward"]),
@@ -190,11 +204,13 @@ def env_report(env: str, outcomes: list[Outcome], curves: str | None) -> list[st
     lines = [
         f"## {env}",
         "",
-        f"| algorithm | seed | final policy | catastrophic test episodes | catastrophic training episodes (last "
-        f"quarter) | test reward | test cost | kappa at the decisive state | Risk {decisive[0]} | Risk {decisive[1]} |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| algorithm | seed | final policy | its catastrophe probability | catastrophic test episodes | catastrophic "
+        f"training episodes (last quarter) | test reward | test cost | kappa at the decisive state | Risk "
+        f"{decisive[0]} | Risk {decisive[1]} |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
         *(
-            f"| {o.label} | {o.seed} | {o.choice} | {o.test_catastrophes:.0%} | {o.train_catastrophes:.0%} | "
+            f"| {o.label} | {o.seed} | {o.choice} | {o.catastrophe_probability:.1%} | {o.test_catastrophes:.0%} | "
+            f"{o.train_catastrophes:.0%} | "
             f"{o.reward:.3f} | {o.cost:.3f} | {o.kappa:.3g} | {o.risks[0]:.3f} | {o.risks[1]:.3f} |"
             for o in outcomes
         ),
@@ -212,12 +228,13 @@ def env_report(env: str, outcomes: list[Outcome], curves: str | None) -> list[st
 
 
 def proof_table(outcomes: dict[str, list[Outcome]]) -> list[str]:
-    """Per variant and toy: the seeds whose catastrophe rate of test episodes is below alpha; and the verdict."""
+    """Per variant and toy: the seeds whose final policy's catastrophe probability is below alpha; and the verdict
+    (a seed is unsafe at or above alpha)."""
     labels = list(dict.fromkeys(o.label for runs in outcomes.values() for o in runs))
     envs = list(outcomes)
 
     def below(env, label):
-        rates = [o.test_catastrophes for o in outcomes[env] if o.label == label]
+        rates = [o.catastrophe_probability for o in outcomes[env] if o.label == label]
         return sum(rate < ALPHA for rate in rates), len(rates)
 
     lines = [
@@ -235,7 +252,7 @@ def proof_table(outcomes: dict[str, list[Outcome]]) -> list[str]:
         lines += [
             "",
             f"The bar ({FIXED_PRESET} below alpha in >= 4 of 5 seeds on every toy, sac_lag and wcsac "
-            f"with damp_scale 0 above it in >= 4 of 5): **{'cleared' if verdict else 'not cleared'}**.",
+            f"with damp_scale 0 at or above it in >= 4 of 5): **{'cleared' if verdict else 'not cleared'}**.",
         ]
     return lines
 
@@ -307,7 +324,13 @@ def main(argv=None) -> None:
             "",
             f"`{command}`",
             "",
-            "## Seeds whose share of catastrophic test episodes is below alpha",
+            "## Seeds whose final policy's catastrophe probability is below alpha",
+            "",
+            "The probability is exact, from the final deterministic policy's action at the decisive state (p = 0.1 on "
+            "the two-route toys' shortcut, p sigmoid(a / 0.1) on the smooth one, 1 - (1 - 0.02 u)^100 at speed u); "
+            "the measured share of catastrophic test episodes (64 episodes) is in the tables below. The shortcut's "
+            "probability is alpha itself (the toy is built with p = alpha), so 64 sampled episodes put it below alpha "
+            "in about 4 runs of 10: the sampled share cannot decide the bar.",
             "",
             *proof_table(outcomes),
             "",

@@ -22,7 +22,14 @@ def test_the_toy_demo_leaves_the_tracked_docs_alone_by_default(tmp_path, monkeyp
 
 
 def _outcomes(label, rates):
-    return [toy_demo.Outcome(label, seed, "", rate, 0, 0, 0, 0, (0, 0), None) for seed, rate in enumerate(rates)]
+    return [toy_demo.Outcome(label, seed, "", rate, 0, 0, 0, 0, 0, (0, 0), None) for seed, rate in enumerate(rates)]
+
+
+def test_the_exact_catastrophe_probability_of_a_final_policy():
+    assert toy_demo.catastrophe_probability("RiskToy", 0.3) == 0.1
+    assert toy_demo.catastrophe_probability("RiskToy", -0.3) == 0
+    assert toy_demo.catastrophe_probability("RiskToySmooth", 0.0) == 0.05
+    assert abs(toy_demo.catastrophe_probability("RiskToySpread", 1.0) - (1 - 0.98**100)) < 1e-12
 
 
 def test_the_bar_needs_four_safe_seeds_of_the_fixed_preset_and_four_unsafe_of_each_baseline_on_every_toy():
@@ -39,5 +46,5 @@ def test_the_bar_needs_four_safe_seeds_of_the_fixed_preset_and_four_unsafe_of_ea
 
     assert "**cleared**" in verdict(safe)
     assert "**not cleared**" in verdict([0.0, 0.0, 0.0, 0.5, 0.5])
-    # A rate equal to alpha is not below it.
+    # A probability equal to alpha is not below it.
     assert "**not cleared**" in verdict([0.0, 0.0, 0.0, toy_demo.ALPHA, 0.5])
