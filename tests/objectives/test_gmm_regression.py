@@ -90,3 +90,23 @@ def test_parameters_regression_underestimates_at_high_blend_as_measured():
         _, mean, distance = train_on_the_crash_chain("parameters", 1.0, 300, seed)
         assert mean < 0.92 * TRUE_MEAN
         assert distance > 0.5
+
+
+@pytest.mark.parametrize("regression, revives", [("moments", True), ("parameters", False)])
+def test_a_dead_component_gets_a_gradient_toward_its_target_weight_only_under_the_moments_regression(
+    regression, revives
+):
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_scvar.objectives.cost_critics import GMMCostCritic
+
+    network = TensorDictModule(torch.nn.Identity(), ["observation"], ["loc", "scale", "weight"])
+    critic = GMMCostCritic(network, num_components=2, regression=regression)
+    logits = torch.tensor([[0.0, -34.5]], requires_grad=True)  # weights 1 - 1e-15 and 1e-15: dead
+    prediction = TensorDict(
+        {"loc": torch.tensor([[0.0, 1.0]]), "scale": torch.ones(1, 2), "weight": torch.softmax(logits, -1)}, [1]
+    )
+    target = (torch.tensor([[0.0, 1.0]]), torch.ones(1, 2), torch.tensor([[0.5, 0.5]]))  # reseeded: revive it
+    critic.regression_loss(prediction, target).sum().backward()
+    # Cross-entropy: the logits' gradient is w - w* = -0.5 at the dead component; squared error: ~ -1e-15.
+    assert (logits.grad[0, 1].item() < -0.4) == revives

@@ -18,6 +18,7 @@ network to functional form (with target parameters) and hands its outputs to the
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import Tensor
@@ -185,14 +186,17 @@ class GMMCostCritic(CostCritic):
       so the mixture keeps the mean). The loss writes those statistics per parameter, each weighted by the
       target's weight ``w*``::
 
-          (w - w*)^2 + w* ((mu - mu*) / s)^2 + w* ((sigma^2 - (sigma*^2 + (mu* - mu)^2)) / s^2)^2
+          w* log(w* / w) + w* ((mu - mu*) / s)^2 + w* ((sigma^2 - (sigma*^2 + (mu* - mu)^2)) / s^2)^2
 
-      (``mu`` in the last term detached; ``s`` the batch's root-mean-square target return, detached). Its
-      minimiser over transitions is ``w = E[w*]``, ``mu = E[w* mu*] / E[w*]`` and ``sigma^2 = E[w* (sigma*^2 +
-      (mu* - mu)^2)] / E[w*]``: the pooled statistics. Squared errors on the raw statistics have the same
-      minimiser but couple each weight to its component's location (``d(w mu)/d mu = w``): under gradient steps
-      light components then hand their mass to their neighbours and the mixture collapses (measured on the
-      crash chain of docs/paper_errata.md §6: one component of weight 0.97).
+      (``mu`` in the last term detached; ``s`` the batch's root-mean-square target return, detached). The weights'
+      term is the cross-entropy of the softmax: its gradient in the logits is ``w - w*``, so a dead component
+      whose target revives it (``reseed_dead``) gets a gradient of order ``w*``. Under a squared error ``(w -
+      w*)^2`` that gradient is of order ``w``: a component of weight 1e-15 never comes back (measured on
+      HopperVelocity, docs/losses.md). Its minimiser over transitions is ``w = E[w*]``, ``mu = E[w* mu*] /
+      E[w*]`` and ``sigma^2 = E[w* (sigma*^2 + (mu* - mu)^2)] / E[w*]``: the pooled statistics. Squared errors on
+      the raw statistics have the same minimiser but couple each weight to its component's location (``d(w mu)/d
+      mu = w``): under gradient steps light components then hand their mass to their neighbours and the mixture
+      collapses (measured on the crash chain of docs/paper_errata.md §6: one component of weight 0.97).
 
     Args:
         network: writes ``loc``, ``scale``, ``weight`` ``[*batch, K]`` (in that order).
@@ -274,8 +278,9 @@ class GMMCostCritic(CostCritic):
         # Second moment about the predicted location: at the fixed point that location is the pooled mean, and the
         # term's minimiser the pooled variance of the component.
         spread = goal_scale.square() + (goal_loc - loc.detach()).square()
+        tiny = torch.finfo(weight.dtype).tiny
         return (
-            (weight - goal_weight).square()
+            goal_weight * (goal_weight.clamp_min(tiny).log() - weight.clamp_min(tiny).log())
             + goal_weight * ((loc - goal_loc) / rms).square()
             + goal_weight * ((scale.square() - spread) / rms.square()).square()
         ).sum(-1)
