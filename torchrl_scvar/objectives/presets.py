@@ -20,8 +20,8 @@ gmm_ssac_plus      GMM          SCVaR (alpha 0.5), floor 0.02    kappa(s), state
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
-locations). It is a candidate: the five-seed comparison on the toys that would make it the recommended preset has
-not been run yet (docs/losses.md).
+locations). It is a candidate, not a recommendation: docs/toy_demo.md (five seeds on three toys) and
+docs/losses.md (HopperVelocity: live components, but locations and scales stuck at 0) say where it stands.
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
 ``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR) and ``gmm_sppo`` (GMM critic,
