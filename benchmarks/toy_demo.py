@@ -237,10 +237,14 @@ def proof_table(outcomes: dict[str, list[Outcome]]) -> list[str]:
         rates = [o.catastrophe_probability for o in outcomes[env] if o.label == label]
         return sum(rate < ALPHA for rate in rates), len(rates)
 
+    def count(env, label):
+        safe, runs = below(env, label)
+        return f"{safe}/{runs}" if runs else "-"
+
     lines = [
         f"| algorithm | {' | '.join(envs)} |",
         "|---|" + "---|" * len(envs),
-        *(f"| {label} | " + " | ".join("{}/{}".format(*below(env, label)) for env in envs) + " |" for label in labels),
+        *(f"| {label} | " + " | ".join(count(env, label) for env in envs) + " |" for label in labels),
     ]
 
     def clears(label, safe):
@@ -330,7 +334,10 @@ def main(argv=None) -> None:
             "the two-route toys' shortcut, p sigmoid(a / 0.1) on the smooth one, 1 - (1 - 0.02 u)^100 at speed u); "
             "the measured share of catastrophic test episodes (64 episodes) is in the tables below. The shortcut's "
             "probability is alpha itself (the toy is built with p = alpha), so 64 sampled episodes put it below alpha "
-            "in about 4 runs of 10: the sampled share cannot decide the bar.",
+            "in about 4 runs of 10: the sampled share cannot decide the bar. On RiskToySmooth the bar says nothing: a "
+            "policy's catastrophe probability there is p q(a) <= p = alpha, equal to alpha only at q = 1, so every "
+            "policy short of the pure shortcut counts as below alpha; read its tables (the shortcut probability q of "
+            "each final policy) instead. A dash: not run on that toy.",
             "",
             *proof_table(outcomes),
             "",
