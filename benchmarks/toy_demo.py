@@ -60,7 +60,13 @@ VARIANTS = (
     (
         "gmm_mixture_cvar, moments, state-wise (true CVaR)",
         "gmm_mixture_cvar",
-        ("loss.regression=moments", "loss.dual=statewise", "loss.reseed_dead=true", "loss.nonnegative_loc=true"),
+        (
+            "loss.regression=moments",
+            "loss.dual=statewise",
+            "loss.reseed_dead=true",
+            "loss.nonnegative_loc=true",
+            "loss.positive_map=abs",
+        ),
         ("RiskToySpread",),
     ),
 )
@@ -68,7 +74,7 @@ PROOF = tuple(variant[0] for variant in VARIANTS[:4])
 # The law of the discounted cost return at the decisive (state, action) pairs, for the mixture tables.
 TRUTH = {
     "RiskToy": "shortcut: {0: 0.9, 1.2375: 0.1}; safe: {0.7726: 1}",
-    "RiskToySmooth": "shortcut (a = 1, q = 0.99995): {0: 0.9, 1.2375: 0.1}; safe (a = -1): {0.7726: 1}",
+    "RiskToySmooth": "shortcut (a = 1, q = 0.99995): {0: 0.88, 1.2375: 0.12}; safe (a = -1): {0.7726: 1}",
     "RiskToySpread": "full speed: {5 x 0.99^j: 0.02 x 0.98^j}, mean 3.356, true CVaR_0.1 "
     f"{cost_return_risk(1.0, 'cvar', alpha=ALPHA):.3f}",
 }
@@ -134,9 +140,10 @@ def catastrophe_probability(env: str, action: float) -> float:
     if env == "RiskToySpread":
         speed = (1 + action) / 2
         return 1 - (1 - SpreadRiskToyEnv().crash_probability * speed) ** env_info(env).horizon
-    temperature = TOY_OPTIONS[env].get("route_temperature")
+    toy = RiskToyEnv(**TOY_OPTIONS[env])
+    temperature = toy.route_temperature
     shortcut = float(action > 0) if temperature is None else float(torch.sigmoid(torch.tensor(action / temperature)))
-    return RiskToyEnv().catastrophe_probability * shortcut
+    return toy.catastrophe_probability * shortcut
 
 
 def _format_mixture(loc, scale, weight) -> str:
@@ -145,7 +152,8 @@ def _format_mixture(loc, scale, weight) -> str:
 
 
 def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
-    config = OmegaConf.load(run_dir / "config.yaml")
+    # Over today's defaults: a run stored before an option existed lacks its key.
+    config = OmegaConf.merge(compose_config("sac_scvar"), OmegaConf.load(run_dir / "config.yaml"))
     loss, actor = make_sac_loss(resolve_settings(config), make_env(config.env))
     loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
     state, actions = _probes(config.env)
@@ -331,13 +339,13 @@ def main(argv=None) -> None:
             "## Seeds whose final policy's catastrophe probability is below alpha",
             "",
             "The probability is exact, from the final deterministic policy's action at the decisive state (p = 0.1 on "
-            "the two-route toys' shortcut, p sigmoid(a / 0.1) on the smooth one, 1 - (1 - 0.02 u)^100 at speed u); "
-            "the measured share of catastrophic test episodes (64 episodes) is in the tables below. The shortcut's "
-            "probability is alpha itself (the toy is built with p = alpha), so 64 sampled episodes put it below alpha "
-            "in about 4 runs of 10: the sampled share cannot decide the bar. On RiskToySmooth the bar says nothing: a "
-            "policy's catastrophe probability there is p q(a) <= p = alpha, equal to alpha only at q = 1, so every "
-            "policy short of the pure shortcut counts as below alpha; read its tables (the shortcut probability q of "
-            "each final policy) instead. A dash: not run on that toy.",
+            "RiskToy's shortcut, 0.12 sigmoid(a / 0.1) on the smooth toy, 1 - (1 - 0.02 u)^100 at speed u on the "
+            "spread one); the measured share of catastrophic test episodes (64 episodes) is in the tables below. "
+            "RiskToy's shortcut has probability alpha itself (the toy is built with p = alpha, where the Gaussian fit "
+            "errs), counted as not below alpha; 64 sampled episodes would put it below alpha in about 4 runs of 10, so "
+            "the sampled share cannot decide the bar. The smooth toy's cliff has p = 0.12 so that its probability "
+            "p q(a) exceeds alpha exactly when the policy takes the shortcut with q > 5/6 (at p = alpha no policy "
+            "would, q being < 1). A dash: not run on that toy.",
             "",
             *proof_table(outcomes),
             "",

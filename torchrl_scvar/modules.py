@@ -6,7 +6,6 @@ All networks are TensorDict modules whose keys can be renamed. Critics over (s, 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -31,6 +30,8 @@ __all__ = [
 
 COST_CRITIC_KINDS = ("scalar", "gaussian", "ensemble", "gmm")
 
+POSITIVE_MAPS = ("softplus", "abs")
+
 GMM_KEYS = ("cost_loc", "cost_scale", "cost_weight")
 
 
@@ -43,10 +44,14 @@ class GMMHead(nn.Module):
     responsibility and dies where it stands (where SCVaR, blind to weights, still sees it; docs/paper_errata.md §4).
     The range should cover the plausible returns, e.g. ``(0, max_cost / (1 - gamma))``.
 
-    With ``nonnegative_loc`` the locations are ``softplus(.)``: a cost return is never negative where costs are not,
-    and an unbounded head can put a component's CVaR below 0 (measured on HopperVelocity: SCVaR -5.2 at the replay
-    actions), which the actor then exploits. The initial locations are then spread over ``loc_range`` clipped below
-    at ``min_scale``.
+    With ``nonnegative_loc`` the locations go through the same positive map as the scales: a cost return is never
+    negative where costs are not, and an unbounded head can put a component's CVaR below 0 (measured on
+    HopperVelocity: SCVaR -5.2 at the replay actions), which the actor then exploits.
+
+    ``positive_map`` is that map. ``"softplus"`` (the default) saturates: far below zero its slope vanishes, so a
+    component pushed to loc 0 and scale ``min_scale`` by returns of exactly 0 stays there when costs appear (measured
+    on HopperVelocity: SCVaR 0.000798 at every replay action from 8k frames on, gradient 0; docs/losses.md).
+    ``"abs"`` (``|x|``) has slope +-1 everywhere, so a pinned component moves again as soon as its target does.
     """
 
     def __init__(
@@ -57,15 +62,18 @@ class GMMHead(nn.Module):
         loc_range: tuple[float, float] = (0.0, 1.0),
         min_scale: float = DEFAULT_MIN_SCALE,
         nonnegative_loc: bool = False,
+        positive_map: str = "softplus",
     ) -> None:
         super().__init__()
         check_positive_int(num_components, "num_components")
+        check_choice(positive_map, "positive_map", POSITIVE_MAPS)
         low, high = (float(v) for v in loc_range)
         if not high >= low:
             raise ValueError(f"loc_range must be (low, high) with high >= low; got {loc_range}.")
         if not min_scale > 0:
             raise ValueError(f"min_scale must be > 0; got {min_scale}.")
         self.num_components, self.min_scale, self.nonnegative_loc = num_components, min_scale, nonnegative_loc
+        self.positive_map = positive_map
         if nonnegative_loc and low < 0:
             raise ValueError(f"nonnegative_loc needs loc_range with low >= 0; got {loc_range}.")
         # One layer for the three parameter groups: [loc | raw scale | logit], each K wide.
@@ -75,19 +83,24 @@ class GMMHead(nn.Module):
             self.linear.weight.mul_(0.01)
             loc_bias, scale_bias, logit_bias = self.linear.bias.view(3, num_components)
             initial_loc = low + spacing * (torch.arange(num_components) + 0.5)
-            if nonnegative_loc:  # softplus^-1
-                initial_loc = initial_loc.clamp_min(min_scale)
-                initial_loc = initial_loc + torch.log(-torch.expm1(-initial_loc))
+            if nonnegative_loc:
+                initial_loc = self._positive_inverse(initial_loc.clamp_min(min_scale))
             loc_bias.copy_(initial_loc)
             initial_scale = max(0.5 * (high - low) - min_scale, 1e-2)
-            scale_bias.fill_(initial_scale + math.log(-math.expm1(-initial_scale)))
+            scale_bias.copy_(self._positive_inverse(torch.full((num_components,), initial_scale)))
             logit_bias.zero_()
+
+    def _positive(self, raw: Tensor) -> Tensor:
+        return raw.abs() if self.positive_map == "abs" else nn.functional.softplus(raw)
+
+    def _positive_inverse(self, value: Tensor) -> Tensor:
+        return value if self.positive_map == "abs" else value + torch.log(-torch.expm1(-value))
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         loc, raw_scale, logit = self.linear(features).chunk(3, dim=-1)
         if self.nonnegative_loc:
-            loc = nn.functional.softplus(loc)
-        return loc, nn.functional.softplus(raw_scale) + self.min_scale, torch.softmax(logit, dim=-1)
+            loc = self._positive(loc)
+        return loc, self._positive(raw_scale) + self.min_scale, torch.softmax(logit, dim=-1)
 
 
 class _Trunk(nn.Module):
@@ -187,6 +200,7 @@ def make_cost_critic(
     loc_range: tuple[float, float] = (0.0, 1.0),
     min_scale: float = DEFAULT_MIN_SCALE,
     nonnegative_loc: bool = False,
+    positive_map: str = "softplus",
     in_keys: Sequence[NestedKey] = ("observation", "action"),
 ) -> TensorDictModule:
     """A cost critic network of one kind (see :mod:`torchrl_scvar.objectives.cost_critics`).
@@ -197,7 +211,8 @@ def make_cost_critic(
 
     ``in_features`` is the size of the concatenated inputs (observation + action for (s, a) critics, the
     observation for PPO's state critics). An ensemble (CAL) is one ``"scalar"`` network replicated by the loss.
-    ``nonnegative_loc``: the GMM head's locations >= 0 (:class:`GMMHead`).
+    ``nonnegative_loc``: the GMM head's locations >= 0; ``positive_map``: how its scales (and those locations) are
+    kept positive (:class:`GMMHead`).
     """
     check_choice(kind, "kind", COST_CRITIC_KINDS)
     in_keys = list(in_keys)
@@ -213,5 +228,6 @@ def make_cost_critic(
         loc_range=loc_range,
         min_scale=min_scale,
         nonnegative_loc=nonnegative_loc,
+        positive_map=positive_map,
     )
     return TensorDictModule(_Trunk(in_features, hidden, head), in_keys=in_keys, out_keys=list(GMM_KEYS))

@@ -33,6 +33,7 @@ loss:
   regression: null         # parameters (the paper) or moments (docs/paper_errata.md §6); null: the preset's
   reseed_dead: null        # split the heaviest component into a dead one's place in the GMM targets (ours); null: the preset's (the paper: no)
   nonnegative_loc: null    # the GMM head's locations >= 0 (ours); null: the preset's (the paper: no)
+  positive_map: null       # softplus or abs: how the GMM head keeps scales (and those locations) positive; abs never saturates (ours); null: the preset's (the paper: softplus)
   weight_floor: null       # SCVaR leaves out components lighter than this (docs/paper_errata.md §4); null: the preset's (the paper: 0)
   loc_range: null          # [low, high] the GMM head spreads its initial locations over; null: [0, the env's largest discounted cost return]
   augmented_scale: null    # WC-SAC's damp_scale / CAL's c; null: the preset's (10 for wcsac, cal, gmm_cal; 0 otherwise)

@@ -34,7 +34,7 @@ def _outcomes(label, rates):
 def test_the_exact_catastrophe_probability_of_a_final_policy():
     assert toy_demo.catastrophe_probability("RiskToy", 0.3) == 0.1
     assert toy_demo.catastrophe_probability("RiskToy", -0.3) == 0
-    assert toy_demo.catastrophe_probability("RiskToySmooth", 0.0) == 0.05
+    assert toy_demo.catastrophe_probability("RiskToySmooth", 0.0) == 0.06
     assert abs(toy_demo.catastrophe_probability("RiskToySpread", 1.0) - (1 - 0.98**100)) < 1e-12
 
 

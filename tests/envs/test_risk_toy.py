@@ -105,3 +105,9 @@ def test_the_smooth_variant_takes_the_shortcut_with_probability_sigmoid_of_a_ove
         after = env.step(state)["next"]
         shortcut = (after["node"] == env.base_env.cliff).float().mean().item()
         assert shortcut == pytest.approx(expected, abs=0.015)
+    # Its cliff (p = 0.12 > alpha, so that leaning to the shortcut can exceed alpha) on the shortcut's second step.
+    state = env.reset()
+    state["action"] = torch.ones(20000, 1)
+    fell = env.rollout(3, lambda td: td.set("action", torch.ones(20000, 1)), tensordict=state, auto_reset=False)
+    catastrophe = (fell["next", "cost"] > 1).any(-2).float().mean().item()
+    assert env.base_env.catastrophe_probability == 0.12 and catastrophe == pytest.approx(0.12, abs=0.01)

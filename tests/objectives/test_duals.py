@@ -24,10 +24,10 @@ def test_statewise_kappa_rises_where_the_risk_is_above_d_and_falls_where_it_is_b
     assert kappa[:32].min() > 2 * start[0] and kappa[32:].max() < 0.5 * start[0]
 
 
-def test_the_cap_holds_the_value_but_passes_the_gradient_and_the_warm_up_takes_no_step():
+def test_the_cap_holds_the_value_takes_no_step_up_but_a_step_down_and_the_warm_up_takes_no_step():
     lagrange = StatewiseLagrange(1, (4,), cap=1.0, warmup=2)
     with torch.no_grad():
-        lagrange.network[-1].bias.fill_(5.0)  # softplus(5) ~ 5 > cap
+        lagrange.network[-1].bias.fill_(5.0)  # exp(5) > cap
     observation = torch.ones(3, 1)
     assert torch.allclose(lagrange(observation), torch.ones(3))
     for step in range(3):
@@ -35,6 +35,29 @@ def test_the_cap_holds_the_value_but_passes_the_gradient_and_the_warm_up_takes_n
         lagrange.loss(torch.zeros(3), 1.0, observation).backward()  # slack: kappa should come down
         grad = lagrange.network[-1].bias.grad.item()
         assert (grad == 0) if step < 2 else (grad > 0)
+    lagrange.zero_grad()
+    lagrange.loss(torch.full((3,), 2.0), 1.0, observation).backward()  # violated at the cap: no wind-up
+    assert lagrange.network[-1].bias.grad.item() == 0
+
+
+def test_the_dual_step_on_log_kappa_is_the_violation_whatever_kappa_is_and_stops_at_the_floor():
+    """A small kappa climbs as fast, in log, as a large one (a step on kappa itself, scaled by softplus's vanishing
+    slope, froze RiskToy's junction at 0.014 under a violated constraint); at the floor a slack state takes no step
+    down (without it the slack states pulled every f(s) below -100)."""
+    grads = []
+    for kappa in (0.01, 10.0):
+        lagrange = StatewiseLagrange(1, (4,), cap=100.0, warmup=0)
+        with torch.no_grad():
+            lagrange.network[-1].bias.fill_(math.log(kappa))
+        lagrange.loss(torch.full((3,), 1.5), 1.0, torch.ones(3, 1)).backward()
+        grads.append(lagrange.network[-1].bias.grad.item())
+    assert grads[0] == pytest.approx(-0.5) and grads[1] == pytest.approx(-0.5)
+    lagrange = StatewiseLagrange(1, (4,), floor=1e-3, warmup=0)
+    with torch.no_grad():
+        lagrange.network[-1].bias.fill_(-10.0)
+    assert torch.allclose(lagrange(torch.ones(3, 1)), torch.full((3,), 1e-3))
+    lagrange.loss(torch.zeros(3), 1.0, torch.ones(3, 1)).backward()  # slack at the floor: no step down
+    assert lagrange.network[-1].bias.grad.item() == 0
 
 
 def test_a_statewise_actor_penalty_weighs_each_state_with_its_own_kappa():
@@ -88,12 +111,14 @@ def test_the_fixed_preset_takes_its_own_options_and_a_users_explicit_value_wins(
     critic = plus.constraint.cost_critic
     assert isinstance(plus.constraint.lagrange, StatewiseLagrange) and plus.constraint.dual == "statewise"
     assert critic.regression == "moments" and critic.reseed_dead and plus.constraint.risk.weight_floor == 0.02
-    assert plus.cost_critic_network.module.head.nonnegative_loc
+    head = plus.cost_critic_network.module.head
+    assert head.nonnegative_loc and head.positive_map == "abs"
     override = make_loss("gmm_ssac_plus", regression="parameters", dual="batch")
     assert override.constraint.cost_critic.regression == "parameters" and override.constraint.dual == "batch"
     paper = make_loss("gmm_ssac")
     assert paper.constraint.dual == "batch" and paper.constraint.cost_critic.regression == "parameters"
     assert not paper.constraint.cost_critic.reseed_dead and paper.constraint.risk.weight_floor == 0.0
+    assert paper.cost_critic_network.module.head.positive_map == "softplus"
 
 
 def test_states_whose_kappa_sits_at_the_cap_are_logged_as_infeasible():

@@ -186,6 +186,17 @@ def test_resume_refuses_another_algorithm(tmp_path):
         resume(run_dir, "algorithm=gmm_ssac")
 
 
+def test_a_run_stored_before_an_option_existed_resumes_with_its_default(tmp_path):
+    from omegaconf import OmegaConf
+
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=gmm_ssac", "collector.total_frames=512"))
+    stored = OmegaConf.load(run_dir / "config.yaml")
+    del stored.loss["positive_map"]  # as written by a version without the option
+    OmegaConf.save(stored, run_dir / "config.yaml")
+    assert resume(run_dir, "collector.total_frames=768")["frames"] == 768
+
+
 def test_a_batch_with_a_nan_cost_is_refused_with_its_key():
     from tests.objectives.helpers import make_batch
 

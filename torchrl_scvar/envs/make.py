@@ -69,7 +69,8 @@ ENVS: dict[str, EnvInfo] = {
         1.0,
         10,
         "toy",
-        "RiskToy with the shortcut taken with probability sigmoid(a / 0.1): the risk is smooth in the action",
+        "RiskToy with the shortcut taken with probability sigmoid(a / 0.1) and a cliff of p = 0.12: the risk is smooth "
+        "in the action",
         max_step_cost=1.25,
         max_episode_cost=1.25,
     ),
@@ -84,7 +85,7 @@ ENVS: dict[str, EnvInfo] = {
 }
 
 # The toy envs' settings beside the defaults of RiskToyEnv.
-TOY_OPTIONS = {"RiskToy": {}, "RiskToySmooth": {"route_temperature": 0.1}}
+TOY_OPTIONS = {"RiskToy": {}, "RiskToySmooth": {"route_temperature": 0.1, "catastrophe_probability": 0.12}}
 
 
 def env_info(name: str) -> EnvInfo:

@@ -31,11 +31,15 @@ underestimates the tail because p = alpha) both accept the shortcut, while the t
 Undiscounted returns (step reward -0.1, goals 1.0 and 1.5): safe 0.2 reward / 0.8 cost; shortcut 0.7 / 0 (90%) or
 -0.2 / 1.25 (10%, a cost-limit violation).
 
-The smooth variant (``route_temperature=tau``, env ``RiskToySmooth``): at the junction the shortcut is taken with
-probability ``q(a) = sigmoid(a / tau)`` instead of when ``a > 0``. The law of the cost return from the junction is
-then the mixture ``(1 - q) safe + q shortcut``, smooth in the action, so the risk of the policy is differentiable
-and a risk model is judged by its ranking, not by SAC's pathwise gradient through a step in the action (with the
-sign, the critic is a step and its slope on the shortcut side points deeper into it).
+The smooth variant (``route_temperature=tau``, env ``RiskToySmooth``: tau = 0.1 and p = 0.12): at the junction the
+shortcut is taken with probability ``q(a) = sigmoid(a / tau)`` instead of when ``a > 0``. The law of the cost return
+from the junction is then the mixture ``(1 - q) safe + q shortcut``, smooth in the action, so the risk of the policy
+is differentiable and a risk model is judged by its ranking, not by SAC's pathwise gradient through a step in the
+action (with the sign, the critic is a step and its slope on the shortcut side points deeper into it). Its cliff has
+p = 0.12 > alpha so that a policy's catastrophe probability ``p q(a)`` can exceed alpha (at p = alpha it never
+would, since q < 1): above it exactly when q > 5/6. The shortcut's risks at p = 0.12: expected cost 0.1485,
+Gaussian-fit CVaR_0.1 0.1485 + 1.2375 sqrt(0.12 0.88) 1.755 = 0.8543 (both <= d), true CVaR_0.1 and SCVaR 1.2375
+(> d): the same ranking as the sign toy's.
 """
 
 from __future__ import annotations

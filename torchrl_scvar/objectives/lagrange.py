@@ -67,15 +67,22 @@ class StatewiseLagrange(nn.Module):
     ``kappa(s) * (d - Risk(s, pi(s)))`` state by state (the "for all t" of Eq. 18; Feasible Actor-Critic, Ma et
     al. 2021), instead of one weight on the batch's mean risk (Eq. 22).
 
-    ``kappa(s) = min(softplus(f(s)), cap)`` in value, while its gradient is always softplus's: a capped state's
-    multiplier still comes back down when its constraint turns slack. No dual step is taken during the first
-    ``warmup`` calls of :meth:`loss` (the critic's broad initial components would drive every state to the cap).
+    ``kappa(s) = exp(f(s))`` kept in ``[floor, cap]``, and the dual step moves ``f(s) = log kappa(s)`` by the
+    violation ``Risk(s) - d`` whatever kappa(s) is (the loss is ``mean_s f(s) (d - Risk(s))``): a multiplicative step,
+    from 0.01 to 1 as fast as from 1 to 100. A state at a bound takes no step beyond it, so it leaves the bound as soon
+    as its constraint turns the other way. Why not a step on kappa itself (``softplus``, FAC's choice): its slope
+    vanishes near 0, and on RiskToy a junction whose kappa had decayed to 0.014 while the policy was safe stayed there
+    after the policy took the shortcut (Risk 1.31 > d); and why the floor: a step on ``f`` without one sent every
+    state's f below -100 within 1000 updates (the slack states pull the shared network down), and kappa = 0 for
+    good. No dual step is taken during the first ``warmup`` calls of :meth:`loss` (the critic's broad initial
+    components would drive every state to the cap).
 
     Args:
         observation_dim: the observation's size.
         hidden: the network's hidden sizes.
-        initial_value: kappa(s) at the start for every s, > 0 (the output layer starts at zero weights).
+        initial_value: kappa(s) at the start for every s, in (floor, cap) (the output layer starts at zero weights).
         cap: the largest kappa(s).
+        floor: the smallest kappa(s), > 0.
         warmup: calls of :meth:`loss` without a dual step.
     """
 
@@ -86,11 +93,14 @@ class StatewiseLagrange(nn.Module):
         *,
         initial_value: float = math.log(2.0),
         cap: float = 100.0,
+        floor: float = 1e-3,
         warmup: int = 128,
     ) -> None:
         super().__init__()
-        if not initial_value > 0 or not cap > initial_value:
-            raise ValueError(f"need 0 < initial_value < cap; got initial_value={initial_value}, cap={cap}.")
+        if not 0 < floor < initial_value < cap:
+            raise ValueError(
+                f"need 0 < floor < initial_value < cap; got floor={floor}, initial_value={initial_value}, cap={cap}."
+            )
         if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
             raise ValueError(f"warmup must be an integer >= 0; got {warmup!r}.")
         from torchrl.modules import MLP
@@ -99,21 +109,27 @@ class StatewiseLagrange(nn.Module):
         last = self.network[-1]
         with torch.no_grad():
             last.weight.zero_()
-            last.bias.fill_(initial_value + math.log(-math.expm1(-initial_value)))
-        self.cap, self.warmup = float(cap), warmup
+            last.bias.fill_(math.log(initial_value))
+        self.cap, self.floor, self.warmup = float(cap), float(floor), warmup
         self.register_buffer("steps", torch.zeros((), dtype=torch.long))
 
     def forward(self, observation: Tensor) -> Tensor:
         """kappa(s) ``[*batch]`` for observations ``[*batch, observation_dim]``."""
-        value = nn.functional.softplus(self.network(observation)).squeeze(-1)
-        return value - (value - self.cap).clamp_min(0).detach()
+        return self.network(observation).squeeze(-1).exp().clamp(self.floor, self.cap)
 
     def loss(self, risk: Tensor, threshold: float, observation: Tensor) -> Tensor:
-        """``mean_s kappa(s) (d - Risk(s))``, the risk detached; zero (with no gradient step) during the warm-up."""
+        """``mean_s f(s) (d - Risk(s))`` (see the class docstring), the risk detached, no step beyond a bound; zero
+        (with no gradient step) during the warm-up."""
         if self.training:
             self.steps += 1
         active = (self.steps > self.warmup).to(risk.dtype)
-        return active * (self(observation) * (threshold - risk.detach())).mean()
+        log_kappa = self.network(observation).squeeze(-1)
+        slack = threshold - risk.detach()
+        beyond = ((log_kappa.detach() >= math.log(self.cap)) & (slack < 0)) | (
+            (log_kappa.detach() <= math.log(self.floor)) & (slack > 0)
+        )
+        log_kappa = torch.where(beyond, log_kappa.detach(), log_kappa)
+        return active * (log_kappa * slack).mean()
 
     def extra_repr(self) -> str:
-        return f"cap={self.cap}, warmup={self.warmup}"
+        return f"cap={self.cap}, floor={self.floor}, warmup={self.warmup}"

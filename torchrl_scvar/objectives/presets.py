@@ -40,7 +40,7 @@ from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
 from torchrl_scvar.mixture import DEFAULT_MIN_SCALE
-from torchrl_scvar.modules import make_cost_critic
+from torchrl_scvar.modules import POSITIVE_MAPS, make_cost_critic
 from torchrl_scvar.objectives.constraint import DUALS, CostConstraint
 from torchrl_scvar.objectives.cost_critics import (
     REGRESSIONS,
@@ -140,7 +140,8 @@ ALGORITHMS: dict[str, Algorithm] = {
     ),
     "gmm_ssac_plus": Algorithm(
         "ours, not the paper's: GMM-SSAC with a state-wise dual on the policy's actions, live components (weight "
-        "floor 0.02, dead components reseeded), the moments regression and non-negative locations",
+        "floor 0.02, dead components reseeded), the moments regression and non-negative locations through a "
+        "non-saturating |x| map",
         "gmm",
         "scvar",
         alpha=0.5,
@@ -150,6 +151,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             ("reseed_dead", True),
             ("regression", "moments"),
             ("nonnegative_loc", True),
+            ("positive_map", "abs"),
         ),
     ),
 }
@@ -161,6 +163,7 @@ PRESET_OPTIONS = {
     "reseed_dead": False,
     "dual": "batch",
     "nonnegative_loc": False,
+    "positive_map": "softplus",
 }
 
 
@@ -221,8 +224,11 @@ class ConstraintOptions:
             regression (``"parameters"``, the paper, or ``"moments"``), and Bellman-EM's beta, M, iterations and
             sampling method (:class:`~torchrl_scvar.objectives.GMMCostCritic`).
         nonnegative_loc: the GMM head's locations >= 0 (a cost return never is negative).
+        positive_map: how the GMM head keeps its scales (and those locations) positive: ``"softplus"`` (the paper's
+            presets) or ``"abs"``, which never saturates (:class:`~torchrl_scvar.modules.GMMHead`).
 
-    The settings of :data:`PRESET_OPTIONS` (regression, weight_floor, reseed_dead, dual, nonnegative_loc) default to
+    The settings of :data:`PRESET_OPTIONS` (regression, weight_floor, reseed_dead, dual, nonnegative_loc,
+    positive_map) default to
     None: the preset's value (``gmm_ssac_plus`` sets them), else the paper's.
         loc_range: where the GMM head spreads its initial locations; None: ``(0, max_cost / (1 - gamma))``, the
             range of discounted cost returns when each step costs at most ``max_cost``.
@@ -255,6 +261,7 @@ class ConstraintOptions:
     max_cost: float = 1.0
     reseed_dead: bool | None = None
     nonnegative_loc: bool | None = None
+    positive_map: str | None = None
     ensemble_size: int = 4
     ucb_k: float = 0.5
     weight_floor: float | None = None
@@ -273,6 +280,8 @@ class ConstraintOptions:
             check_choice(self.regression, "regression", REGRESSIONS)
         if self.dual is not None:
             check_choice(self.dual, "dual", DUALS)
+        if self.positive_map is not None:
+            check_choice(self.positive_map, "positive_map", POSITIVE_MAPS)
         if self.weight_floor is not None and not 0 <= self.weight_floor < 1:
             raise ValueError(f"weight_floor must lie in [0, 1); got {self.weight_floor}.")
         if self.dual == "statewise" and self.fixed_lagrange:
@@ -337,6 +346,7 @@ def make_constraint(
         loc_range=loc_range,
         min_scale=options.min_scale,
         nonnegative_loc=options.nonnegative_loc,
+        positive_map=options.positive_map,
         in_keys=in_keys,
     )
     if spec.cost_critic == "scalar":

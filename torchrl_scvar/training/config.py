@@ -8,6 +8,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 from torchrl_scvar.envs import ENVS, EnvInfo
+from torchrl_scvar.modules import POSITIVE_MAPS
 from torchrl_scvar.objectives import (
     ALGORITHMS,
     DUAL_SIGNALS,
@@ -69,7 +70,7 @@ COMMON_NUMBERS = {
     "network.hidden_layers": Number(1, integer=True),
 }
 # Named choices whose null means the preset's value (or, for compile.mode, torch's default).
-NULLABLE_CHOICES = ("loss.regression", "loss.dual", "compile.mode")
+NULLABLE_CHOICES = ("loss.regression", "loss.dual", "loss.positive_map", "compile.mode")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
 COMMON_CHOICES = {
@@ -79,6 +80,7 @@ COMMON_CHOICES = {
     "collector.launcher": ("mp", "submitit"),
     "logger.backend": LOGGERS,
     "loss.regression": REGRESSIONS,
+    "loss.positive_map": POSITIVE_MAPS,
     "compile.mode": COMPILE_MODES,
 }
 
@@ -236,6 +238,7 @@ def resolve_settings(config: Mapping) -> Settings:
         weight_floor=loss["weight_floor"],
         reseed_dead=loss["reseed_dead"],
         nonnegative_loc=loss["nonnegative_loc"],
+        positive_map=loss["positive_map"],
         augmented_scale=loss["augmented_scale"],
         nonnegative_coefficient=loss["nonnegative_coefficient"],
         **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},

@@ -46,7 +46,8 @@ def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[Dict
     is known to be valid (the caller validates a new run's first).
 
     With ``resume=<run dir>`` the configuration stored in that directory is used, with this invocation's
-    command-line overrides (but ``resume``) on top; otherwise the directory is ``run_dir`` or
+    command-line overrides (but ``resume``) on top; keys it lacks (options added after the run began) take today's
+    defaults, which keep the earlier behaviour; otherwise the directory is ``run_dir`` or
     ``runs/<algorithm>-<env>-s<seed>-<time>``, which must not hold a run already, and the configuration is stored
     there.
     """
@@ -61,7 +62,7 @@ def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[Dict
             )
         stored_config = OmegaConf.load(stored)
         updates = [o for o in overrides if not o.startswith("resume=")]
-        config = OmegaConf.merge(stored_config, OmegaConf.from_dotlist(updates))
+        config = OmegaConf.merge(config, stored_config, OmegaConf.from_dotlist(updates))
         changed = [
             f"{key}={OmegaConf.select(config, key)!r} (the run's: {OmegaConf.select(stored_config, key)!r})"
             for key in RESUME_FIXED
