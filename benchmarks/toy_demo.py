@@ -152,8 +152,7 @@ def _format_mixture(loc, scale, weight) -> str:
 
 
 def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
-    # Over today's defaults: a run stored before an option existed lacks its key.
-    config = OmegaConf.merge(compose_config("sac_scvar"), OmegaConf.load(run_dir / "config.yaml"))
+    config = OmegaConf.load(run_dir / "config.yaml")
     loss, actor = make_sac_loss(resolve_settings(config), make_env(config.env))
     loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
     state, actions = _probes(config.env)

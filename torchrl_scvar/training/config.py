@@ -238,7 +238,7 @@ def resolve_settings(config: Mapping) -> Settings:
         weight_floor=loss["weight_floor"],
         reseed_dead=loss["reseed_dead"],
         nonnegative_loc=loss["nonnegative_loc"],
-        positive_map=loss["positive_map"],
+        positive_map=loss.get("positive_map"),  # absent from runs stored before the option
         augmented_scale=loss["augmented_scale"],
         nonnegative_coefficient=loss["nonnegative_coefficient"],
         **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
