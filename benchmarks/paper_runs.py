@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -254,10 +255,31 @@ ANCHORS = {
 }
 
 
+def reading(rows: list[dict], limit: float) -> list[str]:
+    """What one env's finished cells say, in words: each algorithm's final test cost against the limit, and what
+    the seeds do not allow yet."""
+    import statistics
+
+    out = ["What these cells say:", ""]
+    for label in sorted({s["label"] for s in rows}):
+        group = [s for s in rows if s["label"] == label]
+        cost = statistics.mean(s["final_test_cost"] for s in group)
+        side = "over" if cost > limit else "within"
+        out.append(
+            f"- {label}: final test cost {cost:.1f}, {side} the limit D = {limit:g}, at a final test return of "
+            f"{statistics.mean(s['final_test_return'] for s in group):.1f} ({len(group)} seed(s))."
+        )
+    if min(Counter(s["label"] for s in rows).values()) < 3:
+        out.append(
+            "- Fewer than 3 seeds for some algorithm: no ranking is claimed, and one final evaluation (5 "
+            "deterministic episodes) swings widely from one evaluation to the next (see the curves)."
+        )
+    return out
+
+
 def report(results: Path, docs: Path) -> Path:
     """``docs/results.md`` and its figures, from the finished cells under ``results`` alone."""
     import statistics
-    from collections import Counter
 
     from torchrl_scvar.envs import ENVS
     from torchrl_scvar.training.plot import main as plot_main
@@ -294,7 +316,7 @@ def report(results: Path, docs: Path) -> Path:
                 if fps
                 else f"| {label} | {len(group)} | {statistics.mean(returns):.1f} | {statistics.mean(costs):.1f} | | |"
             )
-        lines.append("")
+        lines += ["", *reading(rows, limit), ""]
     if summaries:
         images = docs.parent / "images"
         images.mkdir(parents=True, exist_ok=True)
@@ -306,8 +328,9 @@ def report(results: Path, docs: Path) -> Path:
     lines += [
         "## Not run yet",
         "",
-        "Cells of the grid without a result (each about an hour of one core here at ~31 frames/s; two run in",
-        "parallel on this 2-core machine): `python -m benchmarks.paper_runs status` lists them.",
+        "Cells of the grid without a result (each about an hour of one core here: 31-37 frames/s after the",
+        "warm-up on an idle machine, ~16 when the cores are shared with other runs; two run in parallel on this",
+        "2-core machine): `python -m benchmarks.paper_runs status` lists them.",
         "",
         "| env | cells left | core-hours (about) |",
         "|---|---|---|",
