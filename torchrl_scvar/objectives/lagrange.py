@@ -74,8 +74,10 @@ class StatewiseLagrange(nn.Module):
     vanishes near 0, and on RiskToy a junction whose kappa had decayed to 0.014 while the policy was safe stayed there
     after the policy took the shortcut (Risk 1.31 > d); and why the floor: a step on ``f`` without one sent every
     state's f below -100 within 1000 updates (the slack states pull the shared network down), and kappa = 0 for
-    good. No dual step is taken during the first ``warmup`` calls of :meth:`loss` (the critic's broad initial
-    components would drive every state to the cap).
+    good. A cap that passes the gradient (f winding up above it while a state stays infeasible) was measured too and
+    did no better: 4 of 5 seeds safe on RiskToy against 5 of 5 (docs/toy_demo.md, this version). No dual step is
+    taken during the first ``warmup`` calls of :meth:`loss` (the critic's broad initial components would drive every
+    state to the cap).
 
     Args:
         observation_dim: the observation's size.
