@@ -140,10 +140,14 @@ def catastrophe_probability(env: str, action: float) -> float:
     if env == "RiskToySpread":
         speed = (1 + action) / 2
         return 1 - (1 - SpreadRiskToyEnv().crash_probability * speed) ** env_info(env).horizon
-    toy = RiskToyEnv(**TOY_OPTIONS[env])
-    temperature = toy.route_temperature
-    shortcut = float(action > 0) if temperature is None else float(torch.sigmoid(torch.tensor(action / temperature)))
-    return toy.catastrophe_probability * shortcut
+    return RiskToyEnv(**TOY_OPTIONS[env]).catastrophe_probability * shortcut_probability(env, action)
+
+
+def shortcut_probability(env: str, action: float) -> float:
+    """The probability that the two-route toy ``env`` takes the shortcut at the junction under ``action``: the sign
+    rule's 0 or 1, or ``sigmoid(a / tau)`` on the smooth toy."""
+    temperature = TOY_OPTIONS[env].get("route_temperature")
+    return float(action > 0) if temperature is None else float(torch.sigmoid(torch.tensor(action / temperature)))
 
 
 def _format_mixture(loc, scale, weight) -> str:
@@ -167,10 +171,8 @@ def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
             mixtures = tuple(_format_mixture(loc[i], scale[i], weight[i]) for i in range(2))
     if config.env == "RiskToySpread":
         choice = f"speed {(1 + action) / 2:.3f}"
-    elif config.env in TOY_OPTIONS and "route_temperature" in TOY_OPTIONS[config.env]:
-        choice = (
-            f"shortcut w.p. {torch.sigmoid(torch.tensor(action / TOY_OPTIONS[config.env]['route_temperature'])):.2f}"
-        )
+    elif "route_temperature" in TOY_OPTIONS[config.env]:
+        choice = f"shortcut w.p. {shortcut_probability(config.env, action):.2f}"
     else:
         choice = "shortcut" if action > 0 else "safe"
     last = {
