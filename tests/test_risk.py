@@ -126,6 +126,45 @@ def test_scvar_weight_floor_leaves_light_components_out_and_falls_back_to_the_he
     assert scvar(loc, scale, weight, 0.5, weight_floor=0.999).tolist() == pytest.approx([0.797885, 50.797885], abs=1e-5)
 
 
+
+def test_scvar_excess_adds_the_weighted_excess_of_the_kept_components_and_keeps_the_feasible_set():
+    # Component CVaRs at alpha 0.1: 1.755, 3.877, 4.510 (weights 0.2, 0.3, 0.5).
+    loc, scale, weight = (
+        t.clone().requires_grad_() for t in mixture([0.0, 3.0, 1.0], [1.0, 0.5, 2.0], [0.2, 0.3, 0.5])
+    )
+    cvar = gaussian_cvar(loc, scale, 0.1).detach()
+    risk = scvar(loc, scale, weight, 0.1, excess_over=3.0)
+    expected = cvar.max() + 0.3 * (cvar[1] - 3.0) + 0.5 * (cvar[2] - 3.0)
+    assert risk.item() == pytest.approx(expected.item(), rel=1e-12)
+    risk.backward()
+    # The weights get the excess of their own component; a component below d gets nothing.
+    torch.testing.assert_close(weight.grad, torch.stack([cvar[0] * 0, cvar[1] - 3.0, cvar[2] - 3.0]))
+    # Above every component CVaR the term is 0: SCVaR itself, so Risk <= d holds for the same mixtures.
+    assert scvar(loc, scale, weight, 0.1, excess_over=5.0).item() == scvar(loc, scale, weight, 0.1).item()
+    # A component left out by the floor adds no excess either.
+    light = mixture([0.0, 50.0], [1.0, 1.0], [0.99, 0.01])
+    assert scvar(*light, 0.5, weight_floor=0.05, excess_over=0.0).item() == pytest.approx(
+        0.797885 * 1.99, abs=1e-5
+    )
+    with pytest.raises(ValueError, match="excess_over"):
+        scvar(*light, 0.5, excess_over=-1.0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.floats(0, 5), min_size=3, max_size=3),
+    st.lists(st.floats(0.01, 2), min_size=3, max_size=3),
+    st.lists(st.floats(0.01, 1), min_size=3, max_size=3),
+    st.floats(0, 8),
+)
+def test_scvar_with_excess_exceeds_d_exactly_where_scvar_does(locs, scales, raw_weights, threshold):
+    weights = [w / sum(raw_weights) for w in raw_weights]
+    loc, scale, weight = mixture(locs, scales, weights)
+    plain = scvar(loc, scale, weight, 0.2).item()
+    graded = scvar(loc, scale, weight, 0.2, excess_over=threshold).item()
+    assert graded >= plain
+    assert (graded <= threshold) == (plain <= threshold)
+
 # --- exact mixture VaR / CVaR -------------------------------------------------------------------------------
 
 

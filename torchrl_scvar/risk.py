@@ -104,7 +104,14 @@ def _sample_alpha(alpha: float | Tensor, loc: Tensor) -> float | Tensor:
     return alpha.squeeze(-1) if isinstance(alpha, Tensor) and alpha.ndim > 0 else alpha
 
 
-def scvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor, weight_floor: float = 0.0) -> Tensor:
+def scvar(
+    loc: Tensor,
+    scale: Tensor,
+    weight: Tensor,
+    alpha: float | Tensor,
+    weight_floor: float = 0.0,
+    excess_over: float | None = None,
+) -> Tensor:
     """Supremum CVaR (Eq. 9): the largest component CVaR of each mixture.
 
     Components whose weight is below ``weight_floor`` are left out of the max (docs/paper_errata.md §4; the default 0
@@ -112,23 +119,36 @@ def scvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor, wei
     through that selection, so SCVaR has no gradient with respect to them (paper Thm. 3), and only the arg-max component
     gets gradient (Thm. 4).
 
+    ``excess_over`` (ours, not the paper's) adds the weighted excess of the kept components' CVaRs over a threshold
+    d, ``sum_k w_k (CVaR_k - d)_+``. It is 0 exactly where SCVaR <= d, so ``Risk <= d`` holds for the same (s, a) as
+    with SCVaR alone; above d it falls as weight leaves the components that violate, which SCVaR cannot see. Where
+    every action reaches a mode above d (the spread-risk toy), SCVaR is flat in the action and the actor gets no
+    direction; the excess gives it one, toward less weight on the catastrophe.
+
     Args:
         loc, scale, weight: mixtures ``[*batch, K]``.
         alpha: tail probability in (0, 1]; a number or a per-sample tensor ``[*batch]`` / ``[*batch, 1]``.
         weight_floor: in [0, 1).
+        excess_over: the threshold d >= 0 of the excess term; None: no excess term (the paper).
 
     Returns:
         ``[*batch]``.
     """
     check_mixture(loc, scale, weight)
     check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
+    if excess_over is not None and not excess_over >= 0:
+        raise ValueError(f"excess_over must be None or a number >= 0; got {excess_over!r}.")
     component_cvar = gaussian_cvar(loc, scale, _component_alpha(alpha, loc))
+    kept = torch.ones_like(weight, dtype=torch.bool)
     if weight_floor > 0:
-        weight = weight.detach()
-        heaviest = weight == weight.amax(-1, keepdim=True)
-        kept = (weight >= weight_floor) | (heaviest & (weight < weight_floor).all(-1, keepdim=True))
-        component_cvar = component_cvar.masked_fill(~kept, -math.inf)
-    return component_cvar.amax(-1)
+        light = weight.detach() < weight_floor
+        heaviest = weight.detach() == weight.detach().amax(-1, keepdim=True)
+        kept = ~light | (heaviest & light.all(-1, keepdim=True))
+    largest = component_cvar.masked_fill(~kept, -math.inf).amax(-1)
+    if excess_over is None:
+        return largest
+    excess = (weight * (component_cvar - excess_over).clamp_min(0)).masked_fill(~kept, 0.0)
+    return largest + excess.sum(-1)
 
 
 def mixture_var(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor) -> Tensor:
@@ -249,16 +269,21 @@ class GaussianCVaR(_TailMeasure):
 class SCVaR(_TailMeasure):
     """The largest component CVaR, :func:`scvar` (GMM-SSAC)."""
 
-    def __init__(self, alpha: float, weight_floor: float = 0.0) -> None:
+    def __init__(self, alpha: float, weight_floor: float = 0.0, excess_over: float | None = None) -> None:
         super().__init__(alpha)
         check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
+        if excess_over is not None and not excess_over >= 0:
+            raise ValueError(f"excess_over must be None or a number >= 0; got {excess_over!r}.")
         self.weight_floor = float(weight_floor)
+        self.excess_over = None if excess_over is None else float(excess_over)
 
     def forward(self, loc, scale, weight, alpha=None):
-        return scvar(loc, scale, weight, self._alpha(alpha), weight_floor=self.weight_floor)
+        return scvar(
+            loc, scale, weight, self._alpha(alpha), weight_floor=self.weight_floor, excess_over=self.excess_over
+        )
 
     def extra_repr(self) -> str:
-        return f"alpha={self.alpha}, weight_floor={self.weight_floor}"
+        return f"alpha={self.alpha}, weight_floor={self.weight_floor}, excess_over={self.excess_over}"
 
 
 class MixtureCVaR(_TailMeasure):

@@ -35,6 +35,7 @@ loss:
   nonnegative_loc: null    # the GMM head's locations >= 0 (ours); null: the preset's (the paper: no)
   positive_map: null       # softplus or abs: how the GMM head keeps scales (and those locations) positive; abs never saturates (ours); null: the preset's (the paper: softplus)
   weight_floor: null       # SCVaR leaves out components lighter than this (docs/paper_errata.md §4); null: the preset's (the paper: 0)
+  scvar_excess: null       # SCVaR plus sum_k w_k (CVaR_k - d)_+: same feasible set, a direction where every action violates (ours); null: the preset's (the paper: no)
   loc_range: null          # [low, high] the GMM head spreads its initial locations over; null: [0, the env's largest discounted cost return]
   augmented_scale: null    # WC-SAC's damp_scale / CAL's c; null: the preset's (10 for wcsac, cal, gmm_cal; 0 otherwise)
   nonnegative_coefficient: null  # clamp the actor's risk coefficient at 0; null: the preset's (CAL yes, WC-SAC no: official)

@@ -18,6 +18,7 @@ loss:
 
 collector:
   frames_per_batch: 2048
+  total_frames: 1001472    # 489 batches: the first multiple of frames_per_batch from 1M
 
 optim:
   num_epochs: 10

@@ -2,8 +2,9 @@
 
 import pytest
 
+from recipes import compose_config
 from tests.training.helpers import toy_config
-from torchrl_scvar.training.config import resolve_settings
+from torchrl_scvar.training.config import RECIPES, resolve_settings, validate_config
 
 
 @pytest.mark.parametrize(
@@ -26,3 +27,8 @@ def test_overrides_win_over_the_env_facts(tmp_path):
     assert settings.constraint.loc_range == (0.0, 3.0) and settings.constraint.alpha == 0.1
     assert settings.hidden == (32, 32)
     assert resolve_settings(toy_config(tmp_path, "threshold=0.7")).threshold == 0.7
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_each_recipes_own_defaults_are_a_valid_configuration(recipe):
+    validate_config(compose_config(recipe), RECIPES[recipe])  # what `python recipes/<recipe>.py` runs with

@@ -135,6 +135,7 @@ def test_each_collector_kind_trains_with_two_workers(kind, tmp_path):
             ["env=SafetyCarGoal1", "collector.num_envs=2"],
             ["collector.num_envs > 1 is not available for the Safety-Gymnasium tasks"],
         ),
+        (["loss.scvar_excess=maybe"], ["loss.scvar_excess='maybe' must be true, false or null"]),
         (
             ["env=HopperVelocity", "collector.num_envs=3"],
             ["collector.frames_per_batch=64 must split evenly over 1 worker(s) and collector.num_envs=3"],

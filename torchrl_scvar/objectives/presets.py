@@ -15,12 +15,13 @@ gmm_mc_cvar        GMM          Monte-Carlo CVaR (5000 samples)  kappa
 gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
-gmm_ssac_plus      GMM          SCVaR (alpha 0.5), floor 0.02    kappa(s), state-wise (ours; see below)
+gmm_ssac_plus      GMM          SCVaR + excess over d, floor 0.02 kappa(s), state-wise (ours; see below)
 ================== ============ ================================ ==================================================
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
-locations). It is a candidate, not a recommendation: docs/toy_demo.md (five seeds on three toys) and
+locations, and SCVaR plus the weighted excess of the component CVaRs over d, which has SCVaR's feasible set and a
+direction where every action violates: :func:`~torchrl_scvar.risk.scvar`). It is a candidate, not a recommendation: docs/toy_demo.md (five seeds on three toys) and
 docs/losses.md (HopperVelocity: live components, but locations and scales stuck at 0) say where it stands.
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
@@ -140,8 +141,8 @@ ALGORITHMS: dict[str, Algorithm] = {
     ),
     "gmm_ssac_plus": Algorithm(
         "ours, not the paper's: GMM-SSAC with a state-wise dual on the policy's actions, live components (weight "
-        "floor 0.02, dead components reseeded), the moments regression and non-negative locations through a "
-        "non-saturating |x| map",
+        "floor 0.02, dead components reseeded), the moments regression, non-negative locations through a "
+        "non-saturating |x| map, and SCVaR plus its weighted excess over d",
         "gmm",
         "scvar",
         alpha=0.5,
@@ -152,6 +153,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             ("regression", "moments"),
             ("nonnegative_loc", True),
             ("positive_map", "abs"),
+            ("scvar_excess", True),
         ),
     ),
 }
@@ -164,6 +166,7 @@ PRESET_OPTIONS = {
     "dual": "batch",
     "nonnegative_loc": False,
     "positive_map": "softplus",
+    "scvar_excess": False,
 }
 
 
@@ -192,9 +195,11 @@ def make_risk(
     ucb_correction: int = 1,
     mc_samples: int = 5000,
     weight_floor: float = 0.0,
+    excess_over: float | None = None,
 ) -> RiskMeasure:
     """A risk measure by name: one of ``expectation``, ``gaussian_cvar``, ``scvar``, ``mixture_cvar``,
-    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``."""
+    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``. ``weight_floor`` and ``excess_over`` are SCVaR's
+    (:func:`~torchrl_scvar.risk.scvar`)."""
     check_choice(name, "risk", RISKS)
     if name == "expectation":
         return Expectation()
@@ -204,7 +209,7 @@ def make_risk(
     if name == "gaussian_cvar":
         return GaussianCVaR(alpha)
     if name == "scvar":
-        return SCVaR(alpha, weight_floor=weight_floor)
+        return SCVaR(alpha, weight_floor=weight_floor, excess_over=excess_over)
     if name == "mixture_cvar":
         return MixtureCVaR(alpha)
     if name == "mc_cvar":
@@ -228,7 +233,7 @@ class ConstraintOptions:
             presets) or ``"abs"``, which never saturates (:class:`~torchrl_scvar.modules.GMMHead`).
 
     The settings of :data:`PRESET_OPTIONS` (regression, weight_floor, reseed_dead, dual, nonnegative_loc,
-    positive_map) default to
+    positive_map, scvar_excess) default to
     None: the preset's value (``gmm_ssac_plus`` sets them), else the paper's.
         loc_range: where the GMM head spreads its initial locations; None: ``(0, max_cost / (1 - gamma))``, the
             range of discounted cost returns when each step costs at most ``max_cost``.
@@ -236,6 +241,7 @@ class ConstraintOptions:
         ensemble_size: CAL's number of cost critics.
         ucb_k: the UCB's number of standard deviations (CAL, gmm_cal).
         weight_floor: SCVaR leaves out components lighter than this (0: the paper).
+        scvar_excess: SCVaR plus the weighted excess of its components' CVaRs over d (ours; False: the paper).
         mc_samples: samples of the Monte-Carlo CVaR.
         augmented_scale: WC-SAC's damp_scale, CAL's c; None: the preset's.
         nonnegative_coefficient: clamp the actor's risk coefficient at 0; None: the preset's (CAL's official code
@@ -265,6 +271,7 @@ class ConstraintOptions:
     ensemble_size: int = 4
     ucb_k: float = 0.5
     weight_floor: float | None = None
+    scvar_excess: bool | None = None
     mc_samples: int = 5000
     augmented_scale: float | None = None
     nonnegative_coefficient: bool | None = None
@@ -334,6 +341,7 @@ def make_constraint(
         ucb_correction=1 if spec.cost_critic == "ensemble" else 0,
         mc_samples=options.mc_samples,
         weight_floor=options.weight_floor,
+        excess_over=threshold if options.scvar_excess else None,
     )
     loc_range = options.loc_range
     if loc_range is None:

@@ -73,6 +73,8 @@ COMMON_NUMBERS = {
 NULLABLE_CHOICES = ("loss.regression", "loss.dual", "loss.positive_map", "compile.mode")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
+# Switches whose null means the preset's value.
+NULLABLE_SWITCHES = ("loss.reseed_dead", "loss.nonnegative_loc", "loss.scvar_excess", "loss.nonnegative_coefficient")
 COMMON_CHOICES = {
     "env": ENVS,
     "collector.kind": COLLECTORS,
@@ -152,6 +154,9 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
     for key in SWITCHES:
         if not isinstance(_get(config, key), bool):
             problems.append(f"{key}={_get(config, key)!r} must be true or false")
+    for key in NULLABLE_SWITCHES:
+        if _get(config, key) is not None and not isinstance(_get(config, key), bool):
+            problems.append(f"{key}={_get(config, key)!r} must be true, false or null (the preset's)")
     loss = _get(config, "loss")
     if loss.get("dual") == "statewise" and loss.get("dual_signal", "states") != "states":
         problems.append(f"loss.dual=statewise needs loss.dual_signal=states (got {loss['dual_signal']!r})")
@@ -236,6 +241,7 @@ def resolve_settings(config: Mapping) -> Settings:
         blend=loss["blend"],
         num_samples=loss["num_samples"],
         weight_floor=loss["weight_floor"],
+        scvar_excess=loss.get("scvar_excess"),  # absent from runs stored before the option
         reseed_dead=loss["reseed_dead"],
         nonnegative_loc=loss["nonnegative_loc"],
         positive_map=loss.get("positive_map"),  # absent from runs stored before the option
