@@ -126,7 +126,6 @@ def test_scvar_weight_floor_leaves_light_components_out_and_falls_back_to_the_he
     assert scvar(loc, scale, weight, 0.5, weight_floor=0.999).tolist() == pytest.approx([0.797885, 50.797885], abs=1e-5)
 
 
-
 def test_scvar_excess_adds_the_weighted_excess_of_the_kept_components_and_keeps_the_feasible_set():
     # Component CVaRs at alpha 0.1: 1.755, 3.877, 4.510 (weights 0.2, 0.3, 0.5).
     loc, scale, weight = (
@@ -143,9 +142,7 @@ def test_scvar_excess_adds_the_weighted_excess_of_the_kept_components_and_keeps_
     assert scvar(loc, scale, weight, 0.1, excess_over=5.0).item() == scvar(loc, scale, weight, 0.1).item()
     # A component left out by the floor adds no excess either.
     light = mixture([0.0, 50.0], [1.0, 1.0], [0.99, 0.01])
-    assert scvar(*light, 0.5, weight_floor=0.05, excess_over=0.0).item() == pytest.approx(
-        0.797885 * 1.99, abs=1e-5
-    )
+    assert scvar(*light, 0.5, weight_floor=0.05, excess_over=0.0).item() == pytest.approx(0.797885 * 1.99, abs=1e-5)
     with pytest.raises(ValueError, match="excess_over"):
         scvar(*light, 0.5, excess_over=-1.0)
 
@@ -164,6 +161,7 @@ def test_scvar_with_excess_exceeds_d_exactly_where_scvar_does(locs, scales, raw_
     graded = scvar(loc, scale, weight, 0.2, excess_over=threshold).item()
     assert graded >= plain
     assert (graded <= threshold) == (plain <= threshold)
+
 
 # --- exact mixture VaR / CVaR -------------------------------------------------------------------------------
 

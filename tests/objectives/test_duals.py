@@ -120,7 +120,8 @@ def test_the_fixed_preset_takes_its_own_options_and_a_users_explicit_value_wins(
     paper = make_loss("gmm_ssac")
     assert paper.constraint.dual == "batch" and paper.constraint.cost_critic.regression == "parameters"
     assert not paper.constraint.cost_critic.reseed_dead and paper.constraint.risk.weight_floor == 0.0
-    assert paper.cost_critic_network.module.head.positive_map == "softplus" and paper.constraint.risk.excess_over is None
+    assert paper.cost_critic_network.module.head.positive_map == "softplus"
+    assert paper.constraint.risk.excess_over is None
 
 
 def test_states_whose_kappa_sits_at_the_cap_are_logged_as_infeasible():

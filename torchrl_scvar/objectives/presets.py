@@ -15,14 +15,15 @@ gmm_mc_cvar        GMM          Monte-Carlo CVaR (5000 samples)  kappa
 gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
-gmm_ssac_plus      GMM          SCVaR + excess over d, floor 0.02 kappa(s), state-wise (ours; see below)
+gmm_ssac_plus      GMM          SCVaR + its excess over d        kappa(s), state-wise (ours; see below)
 ================== ============ ================================ ==================================================
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
-locations, and SCVaR plus the weighted excess of the component CVaRs over d, which has SCVaR's feasible set and a
-direction where every action violates: :func:`~torchrl_scvar.risk.scvar`). It is a candidate, not a recommendation: docs/toy_demo.md (five seeds on three toys) and
-docs/losses.md (HopperVelocity: live components, but locations and scales stuck at 0) say where it stands.
+locations through a non-saturating head, and SCVaR plus the weighted excess of the component CVaRs over d, which
+has SCVaR's feasible set and a direction where every action violates: :func:`~torchrl_scvar.risk.scvar`). It is a
+candidate, not a recommendation: docs/toy_demo.md (five seeds on three toys) and docs/losses.md (HopperVelocity)
+say where it stands.
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
 ``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR) and ``gmm_sppo`` (GMM critic,
