@@ -141,9 +141,10 @@ def _sample_blocks(loc, scale, counts, num_samples, generator, stratified):
     total = batch_shape.numel() * num_samples
 
     def per_slot(*values: Tensor) -> list[Tensor]:
-        table = torch.stack([value.to(dtype).flatten() for value in values], dim=-1)
-        repeated = torch.repeat_interleave(table, flat_counts, dim=0, output_size=total)
-        return [column.view(*batch_shape, num_samples) for column in repeated.unbind(-1)]
+        # One value per row, repeated along it: each result is contiguous, which the elementwise ops after prefer.
+        table = torch.stack([value.to(dtype).flatten() for value in values])
+        repeated = torch.repeat_interleave(table, flat_counts, dim=1, output_size=total)
+        return [row.view(*batch_shape, num_samples) for row in repeated]
 
     if stratified:
         mean, spread, first, size = per_slot(loc, scale, counts.cumsum(-1) - counts, counts)
@@ -209,7 +210,7 @@ def _em_step(samples, loc, scale, weight, sample_weight, min_scale):
     points = samples.unsqueeze(-2)
     # Component-major [B, K, M]: one buffer goes offset -> log joint -> unnormalised responsibility in place (with
     # broadcast operands of shape [B, K, 1], which run vectorised), and the sums over samples run as batched
-    # matmuls over contiguous memory.
+    # matmuls [B, r, M] @ [B, M, K] against its transposed view: 2-3x faster on CPU than [B, K, M] @ [B, M, r].
     joint = points - loc.unsqueeze(-1)
     joint.mul_(scale.reciprocal().unsqueeze(-1))
     torch.addcmul((torch.log(weight) - torch.log(scale)).unsqueeze(-1), joint, joint, value=-0.5, out=joint)
@@ -219,13 +220,13 @@ def _em_step(samples, loc, scale, weight, sample_weight, min_scale):
     per_sample = joint.sum(-2).reciprocal_()
     if sample_weight is not None:
         per_sample = per_sample * sample_weight.reshape(-1, num_samples)
-    first = torch.bmm(joint, torch.stack([per_sample, per_sample * samples], dim=-1))
-    mass, moment = first.unbind(-1)
+    first = torch.bmm(torch.stack([per_sample, per_sample * samples], dim=-2), joint.transpose(-1, -2))
+    mass, moment = first.unbind(-2)
     total = mass.sum(-1, keepdim=True)
     safe_mass = mass.clamp_min(torch.finfo(mass.dtype).tiny)
     new_loc = moment / safe_mass
     deviation = (points - new_loc.unsqueeze(-1)).square_().mul_(joint)
-    spread = torch.bmm(deviation, per_sample.unsqueeze(-1)).squeeze(-1) / safe_mass
+    spread = torch.bmm(per_sample.unsqueeze(-2), deviation.transpose(-1, -2)).squeeze(-2) / safe_mass
     # A component with (numerically) no responsibility would be refit to noise: keep its parameters.
     alive = mass > 10 * torch.finfo(mass.dtype).eps * total
     new_loc = torch.where(alive, new_loc, loc)
