@@ -49,6 +49,7 @@ from torchrl_scvar.training.plot import read_scalar
 ROOT = Path(__file__).resolve().parents[1]
 ALPHA = 0.1  # where the Gaussian fit of the two-route toy's shortcut underestimates its tail (p = alpha)
 ENVS = ("RiskToy", "RiskToySmooth", "RiskToySpread")
+DEFAULT_OUT = ROOT / "runs" / "toy_demo"
 FIXED_PRESET = "gmm_ssac_plus (ours)"
 # (label, preset, extra overrides, toys it runs on: None for all); the first four are the proof's, the others context.
 VARIANTS = (
@@ -196,6 +197,10 @@ def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
     )
 
 
+def _relative(path: Path) -> str:
+    return str(path.resolve().relative_to(ROOT)) if path.resolve().is_relative_to(ROOT) else str(path)
+
+
 def _run_dir(base: Path, env: str, label: str, seed: int) -> Path:
     return base / env / f"{re.sub(r'[^A-Za-z0-9_.]+', '-', label).strip('-')}-s{seed}"
 
@@ -278,7 +283,7 @@ def main(argv=None) -> None:
     parser.add_argument("--frames", type=int, default=16384)
     parser.add_argument("--parallel", type=int, default=1, help="runs at once, one thread each")
     parser.add_argument("--reuse", action="store_true", help="keep runs that already reached their frame budget")
-    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "toy_demo", help="where the runs and results go")
+    parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where the runs and results go")
     parser.add_argument(
         "--docs", action="store_true", help="write the report and figures into docs/ (the committed results) too"
     )
@@ -325,7 +330,8 @@ def main(argv=None) -> None:
     command = "python -m benchmarks.toy_demo " + " ".join(
         [f"--envs {' '.join(args.envs)}", f"--seeds {args.seeds}", f"--frames {args.frames}"]
         + ([f"--variants {' '.join(repr(variant[0]) for variant in variants)}"] if args.variants is not None else [])
-        + ["--docs"]
+        + ([f"--out {_relative(args.out)}"] if args.out != DEFAULT_OUT else [])
+        + (["--docs"] if args.docs else [])
     )
     text = "\n".join(
         [
