@@ -200,10 +200,9 @@ def main(argv=None) -> list[Path]:
     args.out.mkdir(parents=True, exist_ok=True)
     paths = [plot_curves(args.run_dirs, args.out), plot_training_cost_phases(args.run_dirs, args.out)]
     paths += [p for p in (plot_cost_distributions(run_dir, args.out, args.pairs) for run_dir in args.run_dirs) if p]
-    for path in paths:
-        print(path)
     return paths
 
 
 if __name__ == "__main__":
-    main()
+    for path in main():
+        print(path)
