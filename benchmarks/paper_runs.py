@@ -176,7 +176,7 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
     minutes every running cell gets SIGTERM (it checkpoints at its next safe point and resumes next time) and no
     new one starts."""
     deadline = None if stop_after is None else time.monotonic() + 60 * stop_after
-    queue, running = list(cells), {}
+    queue, running, signalled = list(cells), {}, set()
     runs.mkdir(parents=True, exist_ok=True)
     while queue or running:
         while queue and len(running) < parallel and (deadline is None or time.monotonic() < deadline):
@@ -186,9 +186,11 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
             running[cell] = (process, log, time.monotonic())
             print(f"started {cell.name}", flush=True)
         if deadline is not None and time.monotonic() >= deadline:
-            for process, _, _ in running.values():
-                if process.poll() is None:
+            # Once per cell: a second SIGTERM means "stop now", which would skip the safe point's checkpoint.
+            for cell, (process, _, _) in running.items():
+                if process.poll() is None and cell not in signalled:
                     process.send_signal(signal.SIGTERM)
+                    signalled.add(cell)
             queue.clear()
         for cell, (process, log, started) in list(running.items()):
             if process.poll() is None:

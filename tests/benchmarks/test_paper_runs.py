@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import sys
 
 import pytest
 
@@ -48,3 +49,20 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     text = (tmp_path / "docs" / "results.md").read_text()
     assert "| gmm_ssac | 1 |" in text and "| sac_lag | 1 |" in text
     assert (tmp_path / "docs" / "images" / "results_curves.png").is_file()
+
+
+def test_a_stop_sends_one_sigterm_so_the_cell_reaches_its_safe_point(tmp_path, monkeypatch, capsys):
+    # A stand-in for a recipe: its safe point comes 3 s after the first SIGTERM (a second one would mean "stop now");
+    # it exits with the number of SIGTERMs it received.
+    script = (
+        "import signal, sys, time\n"
+        "got = []\n"
+        "signal.signal(signal.SIGTERM, lambda *_: got.append(1))\n"
+        "while not got: time.sleep(0.05)\n"
+        "time.sleep(3)\n"
+        "sys.exit(len(got))\n"
+    )
+    monkeypatch.setattr(paper_runs, "command", lambda cell, runs: [sys.executable, "-c", script])
+    cell = toy_grid().cells[0]
+    paper_runs.run_local([cell], tmp_path / "runs", tmp_path / "results", parallel=1, stop_after=0.01)
+    assert f"stopped {cell.name} (exit 1)" in capsys.readouterr().out
