@@ -136,8 +136,7 @@ def scvar(
     """
     check_mixture(loc, scale, weight)
     check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
-    if excess_over is not None and not excess_over >= 0:
-        raise ValueError(f"excess_over must be None or a number >= 0; got {excess_over!r}.")
+    _check_excess_over(excess_over)
     component_cvar = gaussian_cvar(loc, scale, _component_alpha(alpha, loc))
     kept = torch.ones_like(weight, dtype=torch.bool)
     if weight_floor > 0:
@@ -149,6 +148,11 @@ def scvar(
         return largest
     excess = (weight * (component_cvar - excess_over).clamp_min(0)).masked_fill(~kept, 0.0)
     return largest + excess.sum(-1)
+
+
+def _check_excess_over(excess_over: float | None) -> None:
+    if excess_over is not None and not excess_over >= 0:
+        raise ValueError(f"excess_over must be None or a number >= 0; got {excess_over!r}.")
 
 
 def mixture_var(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor) -> Tensor:
@@ -272,8 +276,7 @@ class SCVaR(_TailMeasure):
     def __init__(self, alpha: float, weight_floor: float = 0.0, excess_over: float | None = None) -> None:
         super().__init__(alpha)
         check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
-        if excess_over is not None and not excess_over >= 0:
-            raise ValueError(f"excess_over must be None or a number >= 0; got {excess_over!r}.")
+        _check_excess_over(excess_over)
         self.weight_floor = float(weight_floor)
         self.excess_over = None if excess_over is None else float(excess_over)
 
