@@ -124,12 +124,16 @@ def make_sac_update(
     hidden=(256, 256),
     compile_mode: str | None = None,
     cudagraphs: bool = False,
+    compiled_em: bool = True,
     **loss_kwargs,
 ):
     """One full update of a preset (loss, backward, Adam step, soft target update) on a fixed random batch, as a
-    closure; compiled with ``torch.compile(mode=compile_mode)`` when given, and captured in a ``CudaGraphModule``
-    with ``cudagraphs`` (CUDA), as TorchRL's sota-implementations do."""
+    closure, through the recipes' ``compile`` section (:func:`~torchrl_scvar.training.factories.compile_update`):
+    compiled with ``torch.compile(mode=compile_mode)`` when given, captured in a ``CudaGraphModule`` with
+    ``cudagraphs`` (CUDA), and a GMM critic's EM step compiled with ``compiled_em`` (the recipes' default)."""
     from torchrl.objectives import SoftUpdate
+
+    from torchrl_scvar.training.factories import compile_update
 
     loss = make_bench_loss(algorithm, device, observation_dim, action_dim, hidden, **loss_kwargs)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4, capturable=cudagraphs)
@@ -144,10 +148,5 @@ def make_sac_update(
         updater.step()
         return out.detach()
 
-    if compile_mode is not None:
-        update = torch.compile(update, mode=compile_mode)
-    if cudagraphs:
-        from tensordict.nn import CudaGraphModule
-
-        update = CudaGraphModule(update, in_keys=[], out_keys=[], warmup=5)
-    return update
+    options = {"compile": compile_mode is not None, "mode": compile_mode, "cudagraphs": cudagraphs}
+    return compile_update({"compile": {**options, "bellman_em": compiled_em}}, update, loss)

@@ -1,7 +1,7 @@
-"""Cost of the Bellman-EM target (batch 256, M = 500, K = 4, sampling included) next to one plain SAC update of the
-same batch. Goal on the 2-core CPU: at most 3 ms.
+"""Cost of the Bellman-EM target (batch 256, M = 500, K = 4, sampling included; its EM step eager and compiled) next
+to one plain SAC update of the same batch. Goal on the 2-core CPU: at most 3 ms.
 
-    python benchmarks/bench_bellman_em.py [--device cuda] [--default-allocator]
+    python -m benchmarks.bench_bellman_em [--device cuda] [--default-allocator]
 """
 
 from __future__ import annotations
@@ -43,16 +43,24 @@ def main() -> None:
     print(f"# {describe_machine(device)}; glibc allocator tuned: {tuned}")
     for validate in (True, False):
         set_validate_args(validate)
-        for method in ("allocate", "stratified"):
+        for method, compiled in (("allocate", False), ("allocate", True), ("stratified", False)):
             wall, cpu = median_ms(
-                lambda method=method: bellman_em_target(
-                    *current, *target, cost, terminated, gamma=0.99, blend=0.6, num_samples=args.samples, method=method
+                lambda method=method, compiled=compiled: bellman_em_target(
+                    *current,
+                    *target,
+                    cost,
+                    terminated,
+                    gamma=0.99,
+                    blend=0.6,
+                    num_samples=args.samples,
+                    method=method,
+                    compiled_em=compiled,
                 ),
                 device,
             )
             print(
                 f"bellman_em_target  B={args.batch} M={args.samples} K={args.components} {method:10s} "
-                f"validate={validate!s:5s}: CPU {cpu:6.2f} ms, wall {wall:6.2f} ms"
+                f"compiled EM={compiled!s:5s} validate={validate!s:5s}: CPU {cpu:6.2f} ms, wall {wall:6.2f} ms"
             )
     set_validate_args(True)
     wall, cpu = median_ms(make_sac_update("sac", device, args.batch), device, repeats=100)

@@ -22,11 +22,13 @@ CASES = [
     ("wcsac", {}),
     ("cal", {}),
     *[("gmm_ssac", {"num_components": k}) for k in (2, 4, 8)],
+    ("gmm_ssac", {"compiled_em": False}),
+    ("gmm_ssac", {"num_components": 8, "compiled_em": False}),
     ("gmm_ssac", {"dual": "statewise"}),
 ]
 
 
-LABELS = {"num_components": "K"}
+LABELS = {"num_components": "K", "compiled_em": "compiled EM"}
 
 
 def linear_macs(module: torch.nn.Module) -> int:

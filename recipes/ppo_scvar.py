@@ -47,7 +47,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
             target_updater.step()
         return out.detach()
 
-    update = compile_update(config, update)
+    update = compile_update(config, update, loss)
 
     collector = make_collector(config, actor, total_frames=run.frames_left)
     for data in run.batches(collector):

@@ -48,7 +48,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
         target_updater.step()
         return out.detach()
 
-    update = compile_update(config, update)
+    update = compile_update(config, update, loss)
 
     warmup = config.collector.init_random_frames
     collector = make_collector(

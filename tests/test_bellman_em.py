@@ -197,6 +197,18 @@ def test_components_started_far_from_the_data_die_and_only_one_fits():
 # --- the module ---------------------------------------------------------------------------------------------------
 
 
+def test_the_compiled_em_step_gives_the_eager_targets():
+    mixture = (torch.randn(64, 4) + 2, torch.rand(64, 4) + 0.05, torch.softmax(3 * torch.randn(64, 4), -1))
+    next_mixture = (torch.randn(64, 4) + 2, torch.rand(64, 4) + 0.05, torch.softmax(3 * torch.randn(64, 4), -1))
+    args = (*mixture, *next_mixture, torch.rand(64), torch.rand(64) < 0.2)
+    targets = [
+        bellman_em_target(*args, em_iters=2, generator=torch.Generator().manual_seed(1), compiled_em=compiled)
+        for compiled in (False, True)
+    ]
+    for eager, compiled in zip(*targets, strict=True):
+        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+
+
 def test_estimator_module_reads_and_writes_renamed_keys_like_the_function():
     batch = 8
     mixture = (torch.randn(batch, 4), torch.rand(batch, 4) + 0.2, torch.softmax(torch.randn(batch, 4), -1))

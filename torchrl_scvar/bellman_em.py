@@ -55,6 +55,7 @@ def bellman_em_target(
     generator: torch.Generator | None = None,
     method: str = "allocate",
     min_scale: float = DEFAULT_MIN_SCALE,
+    compiled_em: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """EM-refined target mixture at (s, a) of Alg. 2 steps 1-3. No gradient flows through it.
 
@@ -75,6 +76,8 @@ def bellman_em_target(
         generator: optional random generator.
         method: sampling method, see :func:`~torchrl_scvar.mixture.sample_mixture`.
         min_scale: scale floor of EM.
+        compiled_em: run the EM iterations through ``torch.compile`` (fused kernels): the same
+            results up to float rounding, about 2x faster on CPU; the first call of each input shape compiles.
 
     Returns:
         ``(loc, scale, weight)`` of the target mixtures, ``[*batch, K]`` each.
@@ -110,9 +113,25 @@ def bellman_em_target(
             generator,
             stratified=method == "stratified",
         )
+    step = _compiled_em_step if compiled_em else _em_step
     for _ in range(em_iters):
-        loc, scale, weight = _em_step(samples, loc, scale, weight, None, min_scale)
+        loc, scale, weight = step(samples, loc, scale, weight, None, min_scale)
     return loc, scale, weight
+
+
+_COMPILED_EM_STEP = None
+
+
+def _compiled_em_step(*args):
+    """The EM step through ``torch.compile``, made at the first call (importing the compiler costs ~2 s). Inductor
+    fuses its dozen elementwise passes over the ``[B, K, M]`` responsibilities into a few loops: on CPU that cuts
+    its time by a quarter, and more inside an update, whose matmuls have pushed that buffer out of cache
+    (docs/benchmarks.md). Sampling stays eager: compiled, it was slower. Static shapes: each input shape gets
+    kernels of its own (shape-generic ones, which torch makes after a second shape by default, were slower)."""
+    global _COMPILED_EM_STEP
+    if _COMPILED_EM_STEP is None:
+        _COMPILED_EM_STEP = torch.compile(_em_step, dynamic=False)
+    return _COMPILED_EM_STEP(*args)
 
 
 class BellmanEMEstimator(TensorDictModuleBase):
@@ -161,6 +180,7 @@ class BellmanEMEstimator(TensorDictModuleBase):
         em_iters: int = 1,
         method: str = "allocate",
         min_scale: float = DEFAULT_MIN_SCALE,
+        compiled_em: bool = False,
         generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
@@ -172,6 +192,7 @@ class BellmanEMEstimator(TensorDictModuleBase):
             raise ValueError(f"min_scale must be > 0; got {min_scale}.")
         self.gamma, self.blend, self.num_samples = gamma, blend, num_samples
         self.em_iters, self.method, self.min_scale = em_iters, method, min_scale
+        self.compiled_em = compiled_em
         self.tensor_keys = self._AcceptedKeys()
         self.generator = generator
 
@@ -222,6 +243,7 @@ class BellmanEMEstimator(TensorDictModuleBase):
             generator=self.generator,
             method=self.method,
             min_scale=self.min_scale,
+            compiled_em=self.compiled_em,
         )
         for key, value in zip(self.out_keys, target, strict=True):
             tensordict.set(key, value)

@@ -164,12 +164,25 @@ def test_a_stop_during_the_updates_logs_and_checkpoints_the_batch_it_counted(tmp
         (["compile.mode=fast"], "compile.mode='fast' is not one of ['default', 'max-autotune', "),
         (["compile.compile=yes"], "compile.compile='yes' must be true or false"),
         (["compile.cudagraphs=true"], "compile.cudagraphs=true needs device=cuda"),
+        (["compile.bellman_em=1"], "compile.bellman_em=1 must be true or false"),
     ],
 )
 def test_bad_values_get_one_clear_line_before_any_directory_is_made(tmp_path, overrides, expected):
     with pytest.raises(ConfigError) as error:
         train(toy_config(tmp_path / "run", *overrides), overrides)
     assert expected in str(error.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_compiled_em_step_without_a_cpp_compiler_is_refused_before_work(tmp_path, monkeypatch):
+    import torch._inductor.cpp_builder
+
+    def no_compiler():
+        raise RuntimeError("no working C++ compiler found")
+
+    monkeypatch.setattr(torch._inductor.cpp_builder, "get_cpp_compiler", no_compiler)
+    with pytest.raises(ConfigError, match="compile.bellman_em=true on a CPU needs a C\\+\\+ compiler"):
+        train(toy_config(tmp_path / "run", "compile.bellman_em=true"))
     assert not (tmp_path / "run").exists()
 
 

@@ -35,6 +35,17 @@ def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
     assert (tmp_path / "run" / "checkpoints" / "latest").read_text() == f"{256:012d}"
 
 
+def test_the_compile_section_switches_the_gmm_critics_compiled_em_step():
+    from benchmarks._timing import make_bench_loss
+    from torchrl_scvar.training.factories import compile_update
+
+    loss = make_bench_loss("gmm_ssac", torch.device("cpu"), hidden=(8,), num_samples=16)
+    for switch in (True, False):
+        config = {"compile": {"compile": False, "mode": None, "cudagraphs": False, "bellman_em": switch}}
+        compile_update(config, lambda batch: batch, loss)
+        assert loss.constraint.cost_critic.compiled_em is switch
+
+
 @pytest.mark.slow
 def test_a_compiled_update_matches_the_eager_one():
     import torch._inductor.config
@@ -55,8 +66,8 @@ def test_a_compiled_update_matches_the_eager_one():
             optimizer.step()
             return out.detach()
 
-        config = {"compile": {"compile": compiled, "mode": None, "cudagraphs": False}}
-        wrapped = compile_update(config, update)
+        config = {"compile": {"compile": compiled, "mode": None, "cudagraphs": False, "bellman_em": False}}
+        wrapped = compile_update(config, update, loss)
         assert (wrapped is update) != compiled
         return loss, batch, wrapped
 

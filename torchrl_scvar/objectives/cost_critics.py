@@ -206,6 +206,8 @@ class GMMCostCritic(CostCritic):
         regression: ``"parameters"`` (default) or ``"moments"``.
         reseed_dead: where a target's lightest component is dead, split its heaviest one in its place
             (:func:`~torchrl_scvar.mixture.reseed_dead_component`; ours, off by default: the paper lets them be).
+        compiled_em: Bellman-EM's EM iterations through ``torch.compile`` (the same targets up to float rounding,
+            faster; see :func:`~torchrl_scvar.bellman_em_target`). An attribute of the same name switches it later.
     """
 
     expected_outputs = 3
@@ -222,6 +224,7 @@ class GMMCostCritic(CostCritic):
         regression: str = "parameters",
         min_scale: float = DEFAULT_MIN_SCALE,
         reseed_dead: bool = False,
+        compiled_em: bool = False,
     ) -> None:
         super().__init__(network)
         check_positive_int(num_components, "num_components")
@@ -236,6 +239,7 @@ class GMMCostCritic(CostCritic):
         if reseed_dead and num_components < 2:
             raise ValueError("reseed_dead needs num_components >= 2.")
         self.reseed_dead = reseed_dead
+        self.compiled_em = compiled_em
 
     @property
     def num_components(self) -> int:
@@ -264,6 +268,7 @@ class GMMCostCritic(CostCritic):
             em_iters=self.em_iters,
             method=self.method,
             min_scale=self.min_scale,
+            compiled_em=self.compiled_em,
         )
         return reseed_dead_component(*target) if self.reseed_dead else target
 

@@ -72,7 +72,7 @@ COMMON_NUMBERS = {
 # Named choices whose null means the preset's value (or, for compile.mode, torch's default).
 NULLABLE_CHOICES = ("loss.regression", "loss.dual", "loss.positive_map", "compile.mode")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
+SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs", "compile.bellman_em")
 # Switches whose null means the preset's value.
 NULLABLE_SWITCHES = ("loss.reseed_dead", "loss.nonnegative_loc", "loss.scvar_excess", "loss.nonnegative_coefficient")
 COMMON_CHOICES = {
@@ -162,6 +162,8 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
         problems.append(f"loss.dual=statewise needs loss.dual_signal=states (got {loss['dual_signal']!r})")
     if _get(config, "compile.cudagraphs") is True and not str(_get(config, "device")).startswith("cuda"):
         problems.append("compile.cudagraphs=true needs device=cuda (CUDA graphs capture GPU work)")
+    if _get(config, "compile.bellman_em") is True and not str(_get(config, "device")).startswith("cuda"):
+        problems += [problem] if (problem := _cpp_compiler_problem()) else []
     for key in _get(config, "optim.lr"):
         problem = Number(0, open_low=True).problem(f"optim.lr.{key}", _get(config, f"optim.lr.{key}"))
         problems += [problem] if problem else []
@@ -220,6 +222,17 @@ class Settings:
     constraint: ConstraintOptions
     """The preset's constraint settings from the ``loss`` section (the GMM head's ``loc_range`` defaults to the
     env's range of discounted cost returns)."""
+
+
+def _cpp_compiler_problem() -> str | None:
+    """Why torch.compile cannot build CPU kernels here (it needs a C++ compiler), or None."""
+    from torch._inductor.cpp_builder import get_cpp_compiler
+
+    try:
+        get_cpp_compiler()
+    except Exception as error:  # inductor raises its own exception types, which vary between torch versions
+        return f"compile.bellman_em=true on a CPU needs a C++ compiler for torch.compile ({error}); set it false"
+    return None
 
 
 def resolve_settings(config: Mapping) -> Settings:

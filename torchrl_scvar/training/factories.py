@@ -25,7 +25,13 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.modules import make_actor, make_qvalue, make_value
-from torchrl_scvar.objectives import SafePPOLoss, SafeSACLoss, make_safe_ppo_loss, make_safe_sac_loss
+from torchrl_scvar.objectives import (
+    GMMCostCritic,
+    SafePPOLoss,
+    SafeSACLoss,
+    make_safe_ppo_loss,
+    make_safe_sac_loss,
+)
 
 if TYPE_CHECKING:
     from torchrl_scvar.training.config import Settings
@@ -117,11 +123,15 @@ def make_optimizer(config: Mapping, loss: SafeSACLoss | SafePPOLoss) -> torch.op
     )
 
 
-def compile_update(config: Mapping, update: Callable) -> Callable:
-    """``update`` as the ``compile`` section asks: eager (the default), ``torch.compile(update, mode=...)``, and
+def compile_update(config: Mapping, update: Callable, loss) -> Callable:
+    """``update`` as the ``compile`` section asks: eager, ``torch.compile(update, mode=...)`` with ``compile``, and
     captured in a :class:`~tensordict.nn.CudaGraphModule` with ``cudagraphs`` (CUDA), as in TorchRL's
-    sota-implementations. The update must return what it computed (no side effects beyond the parameters')."""
+    sota-implementations. The update must return what it computed (no side effects beyond the parameters').
+    ``bellman_em`` compiles only the EM iterations of ``loss``'s GMM critic, which pays on CPU where a compiled
+    update does not (docs/benchmarks.md)."""
     options = config["compile"]
+    if loss.constraint is not None and isinstance(loss.constraint.cost_critic, GMMCostCritic):
+        loss.constraint.cost_critic.compiled_em = options["bellman_em"]
     if options["compile"]:
         update = torch.compile(update, mode=options["mode"])
     if options["cudagraphs"]:
