@@ -51,3 +51,22 @@ def test_the_pairs_are_distinct_even_when_the_first_copy_has_not_finished_its_ep
     assert pairs_along_episode(rollout, 4)["step"].tolist() == [0, 3, 6, 9]
     done[0, 5] = True
     assert pairs_along_episode(rollout, 4)["step"].tolist() == [0, 2, 3, 5]
+
+
+def test_seeds_are_pooled_and_risk_levels_are_not(tmp_path):
+    from omegaconf import OmegaConf
+
+    from torchrl_scvar.training.plot import _runs_by_env
+
+    runs = [("gmm_ssac", 0.5, 0), ("gmm_ssac", 0.5, 1), ("gmm_ssac", 0.1, 0), ("sac_lag", None, 0)]
+    for algorithm, alpha, seed in runs:
+        run_dir = tmp_path / f"{algorithm}-{alpha}-{seed}"
+        run_dir.mkdir()
+        config = {"env": "HopperVelocity", "algorithm": algorithm, "seed": seed, "loss": {"alpha": alpha}}
+        OmegaConf.save(OmegaConf.create(config), run_dir / "config.yaml")
+    groups = _runs_by_env(sorted(tmp_path.iterdir()))["HopperVelocity"]
+    assert {label: len(group) for label, group in groups.items()} == {
+        "gmm_ssac-a0.1": 1,
+        "gmm_ssac-a0.5": 2,
+        "sac_lag": 1,
+    }

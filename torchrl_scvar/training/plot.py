@@ -47,12 +47,14 @@ def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
-    """``{env: {algorithm: [(run_dir, config), ...]}}``: seeds of one algorithm on one env are pooled, never
-    algorithms across envs."""
+    """``{env: {label: [(run_dir, config), ...]}}``: seeds of one algorithm (and risk level ``loss.alpha``, when set:
+    label ``wcsac-a0.1``) on one env are pooled, never algorithms, risk levels or envs."""
     groups = defaultdict(lambda: defaultdict(list))
     for run_dir in map(Path, run_dirs):
         config = OmegaConf.load(run_dir / "config.yaml")
-        groups[config.env][config.algorithm].append((run_dir, config))
+        alpha = OmegaConf.select(config, "loss.alpha")
+        label = config.algorithm if alpha is None else f"{config.algorithm}-a{alpha:g}"
+        groups[config.env][label].append((run_dir, config))
     return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 
 
@@ -102,7 +104,7 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
     widest = max(len(algorithms) for algorithms in groups.values())
     figure, axes = plt.subplots(len(groups), 1, figsize=(max(6, 2.2 * widest), 4 * len(groups)), squeeze=False)
     for axis, (env, algorithms) in zip(axes[:, 0], groups.items(), strict=True):
-        positions, data, labels = [], [], []
+        positions, data, labels, names = [], [], [], []
         for group, (algorithm, runs) in enumerate(algorithms.items()):
             pooled = [read_scalar(run_dir, "train/episode_cost") for run_dir, _ in runs]
             frames = np.concatenate([f for f, _ in pooled])
@@ -114,10 +116,13 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
                 inside = (frames > edges[phase]) & (frames <= edges[phase + 1])
                 data.append(costs[inside] if inside.any() else np.zeros(1))
                 positions.append(group * 5 + phase)
-                labels.append(f"{algorithm}\nQ{phase + 1}" if phase == 0 else f"Q{phase + 1}")
+                labels.append(f"Q{phase + 1}")
+            names.append((group * 5 + 1.5, algorithm))
         if data:
             axis.boxplot(data, positions=positions, widths=0.7)
             axis.set_xticks(positions, labels, fontsize=7)
+            for middle, name in names:  # centred under its four phases (x in data units, y in axes units)
+                axis.text(middle, -0.1, name, transform=axis.get_xaxis_transform(), ha="center", va="top", fontsize=9)
         limit = _cost_limit(next(iter(algorithms.values()))[0][1])
         axis.axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         axis.legend(fontsize=8)
