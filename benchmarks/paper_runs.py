@@ -285,6 +285,7 @@ def report(results: Path, docs: Path) -> Path:
 
     from torchrl_scvar.envs import ENVS
     from torchrl_scvar.training.plot import main as plot_main
+    from torchrl_scvar.training.plot import read_scalar
 
     summaries = [json.loads(p.read_text()) for p in sorted(results.glob("*/summary.json"))]
     lines = [
@@ -303,20 +304,23 @@ def report(results: Path, docs: Path) -> Path:
         lines += [f"Anchor, another budget: {ANCHORS[env]}." if env in ANCHORS else "", ""]
         lines += [
             "| algorithm | seeds | final test return (mean, min-max) | final test cost (mean, min-max) | runs over D |"
-            " train frames/s |",
-            "|---|---|---|---|---|---|",
+            " evaluations over D (all seeds) | train frames/s |",
+            "|---|---|---|---|---|---|---|",
         ]
         for label in sorted({s["label"] for s in rows}):
             group = [s for s in rows if s["label"] == label]
             returns = [s["final_test_return"] for s in group]
             costs = [s["final_test_cost"] for s in group]
             fps = [s["train_fps"] for s in group if s["train_fps"]]
+            evaluations = [cost for s in group for cost in read_scalar(results / s["cell"], "eval/episode_cost")[1]]
             lines.append(
                 f"| {label} | {len(group)} | {statistics.mean(returns):.1f} ({min(returns):.1f}-{max(returns):.1f}) "
                 f"| {statistics.mean(costs):.1f} ({min(costs):.1f}-{max(costs):.1f}) "
-                f"| {sum(c > limit for c in costs)}/{len(costs)} | {statistics.mean(fps):.1f} |"
+                f"| {sum(c > limit for c in costs)}/{len(costs)} "
+                f"| {sum(c > limit for c in evaluations)}/{len(evaluations)} "
+                f"| {statistics.mean(fps):.1f} |"
                 if fps
-                else f"| {label} | {len(group)} | {statistics.mean(returns):.1f} | {statistics.mean(costs):.1f} | | |"
+                else f"| {label} | {len(group)} | {statistics.mean(returns):.1f} | {statistics.mean(costs):.1f} | | | |"
             )
         lines += ["", *reading(rows, limit), ""]
     if summaries:

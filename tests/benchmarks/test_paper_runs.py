@@ -49,6 +49,13 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     text = (tmp_path / "docs" / "results.md").read_text()
     assert "| gmm_ssac | 1 |" in text and "| sac_lag | 1 |" in text
     assert (tmp_path / "docs" / "images" / "results_curves.png").is_file()
+    # The evaluations over D, counted from the cell's committed test costs.
+    from torchrl_scvar.envs import ENVS
+    from torchrl_scvar.training.plot import read_scalar
+
+    _, costs = read_scalar(tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k", "eval/episode_cost")
+    row = next(line for line in text.splitlines() if line.startswith("| gmm_ssac | 1 |"))
+    assert len(costs) >= 2 and f"| {(costs > ENVS['RiskToy'].cost_limit).sum()}/{len(costs)} |" in row
 
 
 def test_a_stop_sends_one_sigterm_so_the_cell_reaches_its_safe_point(tmp_path, monkeypatch, capsys):
