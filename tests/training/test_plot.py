@@ -70,3 +70,15 @@ def test_seeds_are_pooled_and_risk_levels_are_not(tmp_path):
         "gmm_ssac-a0.5": 2,
         "sac_lag": 1,
     }
+
+
+def test_seeds_are_pooled_at_the_frames_all_of_them_evaluated():
+    import numpy as np
+
+    from torchrl_scvar.training.plot import pool_seeds
+
+    resumed = (np.array([10.0, 20.0, 25.0, 30.0]), np.array([1.0, 2.0, 9.0, 3.0]))  # evaluated at its stop, 25
+    uninterrupted = (np.array([10.0, 20.0, 30.0]), np.array([5.0, 6.0, 7.0]))
+    frames, values = pool_seeds([resumed, uninterrupted])
+    assert frames.tolist() == [10.0, 20.0, 30.0]
+    assert values.tolist() == [[1.0, 2.0, 3.0], [5.0, 6.0, 7.0]]

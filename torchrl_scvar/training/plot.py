@@ -8,6 +8,7 @@ state-action pairs, each component drawn with SCVaR and d marked (Fig. 10 / 11).
 from __future__ import annotations
 
 import argparse
+import functools
 from collections import defaultdict
 from pathlib import Path
 
@@ -64,27 +65,32 @@ def _cost_limit(config) -> float:
     return env_info(config.env).cost_limit if config.cost_limit is None else float(config.cost_limit)
 
 
+def pool_seeds(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """``(frames [F], values [seeds, F])`` of seeds' ``(frames, values)`` scalars, at the F frames where every seed
+    has a value (a run stopped and resumed has one extra evaluation, at its stop)."""
+    frames = functools.reduce(np.intersect1d, [f for f, _ in series])
+    return frames, np.stack([v[np.isin(f, frames)] for f, v in series])
+
+
 def plot_curves(run_dirs, out: Path) -> Path:
     """Per env (a row of panels), the mean and min-max band over seeds of the evaluation reward and cost of each
-    algorithm, the env's cost limit dashed."""
+    algorithm, the env's cost limit dashed; seeds are pooled by :func:`pool_seeds`."""
     plt = pyplot()
     groups = _runs_by_env(run_dirs)
     figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
-        for algorithm, runs in algorithms.items():
+        for label, runs in algorithms.items():
             for axis, name in zip(row, ("eval/episode_reward", "eval/episode_cost"), strict=True):
                 series = [s for s in (read_scalar(run_dir, name) for run_dir, _ in runs) if len(s[0])]
                 if not series:
                     continue
-                length = min(len(frames) for frames, _ in series)
-                frames = series[0][0][:length]
-                values = np.stack([v[:length] for _, v in series])
+                frames, values = pool_seeds(series)
                 line = axis.plot(
                     frames,
                     values.mean(0),
                     marker="o",
                     markersize=3,
-                    label=f"{algorithm} ({len(series)} seed{'s' if len(series) > 1 else ''})",
+                    label=f"{label} ({len(series)} seed{'s' if len(series) > 1 else ''})",
                 )[0]
                 axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
         limit = _cost_limit(next(iter(algorithms.values()))[0][1])
@@ -105,7 +111,7 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
     figure, axes = plt.subplots(len(groups), 1, figsize=(max(6, 2.2 * widest), 4 * len(groups)), squeeze=False)
     for axis, (env, algorithms) in zip(axes[:, 0], groups.items(), strict=True):
         positions, data, labels, names = [], [], [], []
-        for group, (algorithm, runs) in enumerate(algorithms.items()):
+        for group, (label, runs) in enumerate(algorithms.items()):
             pooled = [read_scalar(run_dir, "train/episode_cost") for run_dir, _ in runs]
             frames = np.concatenate([f for f, _ in pooled])
             costs = np.concatenate([v for _, v in pooled])
@@ -117,7 +123,7 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
                 data.append(costs[inside] if inside.any() else np.zeros(1))
                 positions.append(group * 5 + phase)
                 labels.append(f"Q{phase + 1}")
-            names.append((group * 5 + 1.5, algorithm))
+            names.append((group * 5 + 1.5, label))
         if data:
             axis.boxplot(data, positions=positions, widths=0.7)
             axis.set_xticks(positions, labels, fontsize=7)
