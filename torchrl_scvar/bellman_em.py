@@ -76,8 +76,9 @@ def bellman_em_target(
         generator: optional random generator.
         method: sampling method, see :func:`~torchrl_scvar.mixture.sample_mixture`.
         min_scale: scale floor of EM.
-        compiled_em: run the EM iterations through ``torch.compile`` (fused kernels): the same
-            results up to float rounding, about 2x faster on CPU; the first call of each input shape compiles.
+        compiled_em: run the EM iterations through ``torch.compile`` (fused kernels): the same results up to
+            float rounding, the EM step about 2x faster on CPU (the whole target 2.9 -> 2.2 ms at B = 256, M = 500,
+            K = 4); the first call of each input shape compiles.
 
     Returns:
         ``(loc, scale, weight)`` of the target mixtures, ``[*batch, K]`` each.
@@ -124,8 +125,8 @@ _COMPILED_EM_STEP = None
 
 def _compiled_em_step(*args):
     """The EM step through ``torch.compile``, made at the first call (importing the compiler costs ~2 s). Inductor
-    fuses its dozen elementwise passes over the ``[B, K, M]`` responsibilities into a few loops: on CPU that cuts
-    its time by a quarter, and more inside an update, whose matmuls have pushed that buffer out of cache
+    fuses its dozen elementwise passes over the ``[B, K, M]`` responsibilities into a few loops: on CPU that halves
+    its time, and saves more inside an update, whose matmuls have pushed that buffer out of cache
     (docs/benchmarks.md). Sampling stays eager: compiled, it was slower. Static shapes: each input shape gets
     kernels of its own (shape-generic ones, which torch makes after a second shape by default, were slower)."""
     global _COMPILED_EM_STEP
