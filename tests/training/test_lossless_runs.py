@@ -182,8 +182,10 @@ def test_a_compiled_em_step_without_a_cpp_compiler_is_refused_before_work(tmp_pa
 
     monkeypatch.setattr(torch._inductor.cpp_builder, "get_cpp_compiler", no_compiler)
     with pytest.raises(ConfigError, match="compile.bellman_em=true on a CPU needs a C\\+\\+ compiler"):
-        train(toy_config(tmp_path / "run", "compile.bellman_em=true"))
+        train(toy_config(tmp_path / "run", "algorithm=gmm_ssac", "compile.bellman_em=true"))
     assert not (tmp_path / "run").exists()
+    # A preset without a GMM critic compiles nothing, so it needs no compiler.
+    assert train(toy_config(tmp_path / "sac_lag", "algorithm=sac_lag", "compile.bellman_em=true"))["frames"] > 0
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message of a machine without CUDA")

@@ -162,7 +162,9 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
         problems.append(f"loss.dual=statewise needs loss.dual_signal=states (got {loss['dual_signal']!r})")
     if _get(config, "compile.cudagraphs") is True and not str(_get(config, "device")).startswith("cuda"):
         problems.append("compile.cudagraphs=true needs device=cuda (CUDA graphs capture GPU work)")
-    if _get(config, "compile.bellman_em") is True and not str(_get(config, "device")).startswith("cuda"):
+    preset = recipe.algorithms.get(_get(config, "algorithm"))
+    gmm_critic = preset is not None and preset.cost_critic == "gmm"
+    if gmm_critic and _get(config, "compile.bellman_em") is True and not str(_get(config, "device")).startswith("cuda"):
         problems += [problem] if (problem := _cpp_compiler_problem()) else []
     for key in _get(config, "optim.lr"):
         problem = Number(0, open_low=True).problem(f"optim.lr.{key}", _get(config, f"optim.lr.{key}"))
