@@ -28,9 +28,19 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from torchrl_scvar.training.plot import run_label
+
 ROOT = Path(__file__).resolve().parents[1]
 CSV_LOGS = "logs/train/scalars"
-KEPT_LOGS = ("eval/episode_reward", "eval/episode_cost", "eval/violation_rate", "train/episode_cost", "train/fps")
+KEPT_LOGS = (
+    "eval/episode_reward",
+    "eval/episode_cost",
+    "eval/violation_rate",
+    "train/episode_cost",
+    "train/fps",
+    "loss/risk",
+    "loss/kappa",
+)
 
 
 @dataclass(frozen=True)
@@ -76,18 +86,19 @@ def _task_cells(env: str, frames: int, seeds=(0, 1, 2)) -> list[Cell]:
     # Per-step settings of the paper's Table 1 (the recipe's defaults); WC-SAC at alpha 0.1 as the paper runs it,
     # GMM-SSAC at the paper's alpha 0.5, and our fixed preset beside it.
     rows = [
-        ("sac", (), ""),
-        ("sac_lag", (), ""),
-        ("wcsac", ("loss.alpha=0.1",), "wcsac-a0.1"),
-        ("cal", (), ""),
-        ("gmm_ssac", ("loss.alpha=0.5",), "gmm_ssac-a0.5"),
-        ("gmm_ssac_plus", (), ""),  # ours (docs/losses.md), at its preset's alpha 0.5
+        ("sac", None),
+        ("sac_lag", None),
+        ("wcsac", 0.1),
+        ("cal", None),
+        ("gmm_ssac", 0.5),
+        ("gmm_ssac_plus", None),  # ours (docs/losses.md), at its preset's alpha 0.5
     ]
     checkpoints = (f"checkpoint.interval_frames={min(frames, 20_000)}", f"eval.interval_frames={min(frames, 10_000)}")
     return [
-        Cell(env, algorithm, seed, frames, (*options, *checkpoints), label)
+        Cell(env, algorithm, seed, frames, (*risk_level, *checkpoints), run_label(algorithm, alpha))
         for seed in seeds
-        for algorithm, options, label in rows
+        for algorithm, alpha in rows
+        for risk_level in [() if alpha is None else (f"loss.alpha={alpha}",)]
     ]
 
 
@@ -257,26 +268,47 @@ ANCHORS = {
 }
 
 
-def reading(rows: list[dict], limit: float) -> list[str]:
-    """What one env's finished cells say, in words: each algorithm's final test cost against the limit, and what
-    the seeds do not allow yet."""
+def reading(rows: list[dict], limit: float, results: Path) -> list[str]:
+    """What one env's finished cells say, in words: each algorithm's final test cost against the limit, what its
+    dual saw at the end (the critic's risk estimate against d, and kappa), and what the seeds do not allow yet."""
     import statistics
+
+    from omegaconf import OmegaConf
+
+    from torchrl_scvar.training.plot import read_scalar, threshold_of
 
     out = ["What these cells say:", ""]
     for label in sorted({s["label"] for s in rows}):
         group = [s for s in rows if s["label"] == label]
         cost = statistics.mean(s["final_test_cost"] for s in group)
         side = "over" if cost > limit else "within"
-        out.append(
+        line = (
             f"- {label}: final test cost {cost:.1f}, {side} the limit D = {limit:g}, at a final test return of "
             f"{statistics.mean(s['final_test_return'] for s in group):.1f} ({len(group)} seed(s))."
         )
+        risks = [_last_tenth(read_scalar(results / s["cell"], "loss/risk")) for s in group]
+        kappas = [_last_tenth(read_scalar(results / s["cell"], "loss/kappa")) for s in group]
+        if all(r is not None for r in risks + kappas):
+            threshold = threshold_of(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
+            line += (
+                f" Over the last tenth of training its dual saw a risk estimate of {statistics.mean(risks):.2f} on "
+                f"replay pairs against d = {threshold:.3g}, with kappa {statistics.mean(kappas):.3g}."
+            )
+        out.append(line)
     if min(Counter(s["label"] for s in rows).values()) < 3:
         out.append(
             "- Fewer than 3 seeds for some algorithm: no ranking is claimed, and one final evaluation (5 "
             "deterministic episodes) swings widely from one evaluation to the next (see the curves)."
         )
     return out
+
+
+def _last_tenth(scalar) -> float | None:
+    """The mean of a logged ``(frames, values)`` scalar over the last tenth of its frames; None if not logged."""
+    frames, values = scalar
+    if not len(frames):
+        return None
+    return float(values[frames >= 0.9 * frames.max()].mean())
 
 
 def report(results: Path, docs: Path) -> Path:
@@ -322,12 +354,12 @@ def report(results: Path, docs: Path) -> Path:
                 if fps
                 else f"| {label} | {len(group)} | {statistics.mean(returns):.1f} | {statistics.mean(costs):.1f} | | | |"
             )
-        lines += ["", *reading(rows, limit), ""]
+        lines += ["", *reading(rows, limit, results), ""]
     if summaries:
         images = docs.parent / "images"
         images.mkdir(parents=True, exist_ok=True)
         for path in plot_main([str(p.parent) for p in sorted(results.glob("*/summary.json"))] + ["--out", str(images)]):
-            if path.name in ("curves.png", "training_cost_phases.png"):
+            if path.name in ("curves.png", "training_cost_phases.png", "dual.png"):
                 target = images / f"results_{path.name}"
                 path.replace(target)
                 lines += [f"![{path.stem}](images/{target.name})", ""]

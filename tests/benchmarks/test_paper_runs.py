@@ -28,6 +28,12 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     assert paper_runs.command(cell, tmp_path)[-1] == f"resume={tmp_path / cell.name}"
     names = [cell.name for cell in paper_runs.GRID.cells]
     assert len(names) == len(set(names)) and names[0].startswith("HopperVelocity")
+    # The grid's labels are the figures' labels (one helper names both).
+    from torchrl_scvar.training.plot import run_label
+
+    for cell in paper_runs.GRID.cells:
+        alpha = next((float(o.split("=")[1]) for o in cell.options if o.startswith("loss.alpha=")), None)
+        assert cell.label == run_label(cell.algorithm, alpha)
 
 
 @pytest.mark.slow
@@ -49,6 +55,8 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     text = (tmp_path / "docs" / "results.md").read_text()
     assert "| gmm_ssac | 1 |" in text and "| sac_lag | 1 |" in text
     assert (tmp_path / "docs" / "images" / "results_curves.png").is_file()
+    assert (tmp_path / "docs" / "images" / "results_dual.png").is_file()
+    assert "- gmm_ssac: " in text and "its dual saw a risk estimate of" in text
     # The evaluations over D, counted from the cell's committed test costs.
     from torchrl_scvar.envs import ENVS
     from torchrl_scvar.training.plot import read_scalar

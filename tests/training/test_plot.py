@@ -24,6 +24,7 @@ def test_plots_are_written_as_images_one_panel_row_per_env(tmp_path):
         "cost_distributions_gmm_ssac-0.png",
         "cost_distributions_gmm_ssac-1.png",
         "curves.png",
+        "dual.png",
         "training_cost_phases.png",
     ]
     for path in paths:
@@ -82,3 +83,22 @@ def test_seeds_are_pooled_at_the_frames_all_of_them_evaluated():
     frames, values = pool_seeds([resumed, uninterrupted])
     assert frames.tolist() == [10.0, 20.0, 30.0]
     assert values.tolist() == [[1.0, 2.0, 3.0], [5.0, 6.0, 7.0]]
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["env=HopperVelocity"], ["cost_limit=10", "horizon=500", "gamma=0.95"], ["threshold=1.7"]],
+)
+def test_the_dual_figure_marks_the_threshold_the_recipe_resolves(tmp_path, overrides):
+    from torchrl_scvar.training.config import resolve_settings
+    from torchrl_scvar.training.plot import threshold_of
+
+    config = toy_config(tmp_path, *overrides)
+    assert threshold_of(config) == pytest.approx(resolve_settings(config).threshold, rel=1e-12)
+
+
+def test_the_dual_figure_is_left_out_when_no_run_has_a_dual(tmp_path):
+    from torchrl_scvar.training.plot import plot_dual
+
+    train(toy_config(tmp_path / "sac", "algorithm=sac"))
+    assert plot_dual([tmp_path / "sac"], tmp_path / "plots") is None

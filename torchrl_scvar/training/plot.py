@@ -16,7 +16,15 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-__all__ = ["pairs_along_episode", "plot_cost_distributions", "plot_curves", "plot_training_cost_phases", "read_scalar"]
+__all__ = [
+    "pairs_along_episode",
+    "plot_cost_distributions",
+    "plot_curves",
+    "plot_dual",
+    "plot_training_cost_phases",
+    "read_scalar",
+    "run_label",
+]
 
 
 def pyplot():
@@ -47,15 +55,19 @@ def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, 0], rows[:, 1]
 
 
+def run_label(algorithm: str, alpha: float | None) -> str:
+    """What a run is called in figures and tables: the algorithm, and its risk level when one is set
+    (``wcsac-a0.1``)."""
+    return algorithm if alpha is None else f"{algorithm}-a{alpha:g}"
+
+
 def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
     """``{env: {label: [(run_dir, config), ...]}}``: seeds of one algorithm (and risk level ``loss.alpha``, when set:
     label ``wcsac-a0.1``) on one env are pooled, never algorithms, risk levels or envs."""
     groups = defaultdict(lambda: defaultdict(list))
     for run_dir in map(Path, run_dirs):
         config = OmegaConf.load(run_dir / "config.yaml")
-        alpha = OmegaConf.select(config, "loss.alpha")
-        label = config.algorithm if alpha is None else f"{config.algorithm}-a{alpha:g}"
-        groups[config.env][label].append((run_dir, config))
+        groups[config.env][run_label(config.algorithm, OmegaConf.select(config, "loss.alpha"))].append((run_dir, config))
     return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 
 
@@ -65,11 +77,26 @@ def _cost_limit(config) -> float:
     return env_info(config.env).cost_limit if config.cost_limit is None else float(config.cost_limit)
 
 
+def threshold_of(config) -> float:
+    """The per-step threshold d of a run's constraint (Eq. 19), as the recipe resolves it."""
+    from torchrl_scvar.envs import env_info
+    from torchrl_scvar.objectives import discounted_threshold
+
+    if config.threshold is not None:
+        return float(config.threshold)
+    horizon = env_info(config.env).horizon if config.horizon is None else int(config.horizon)
+    return discounted_threshold(_cost_limit(config), config.gamma, horizon)
+
+
 def pool_seeds(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
     """``(frames [F], values [seeds, F])`` of seeds' ``(frames, values)`` scalars, at the F frames where every seed
     has a value (a run stopped and resumed has one extra evaluation, at its stop)."""
     frames = functools.reduce(np.intersect1d, [f for f, _ in series])
     return frames, np.stack([v[np.isin(f, frames)] for f, v in series])
+
+
+def _with_seeds(label: str, seeds: int) -> str:
+    return f"{label} ({seeds} seed{'s' if seeds > 1 else ''})"
 
 
 def plot_curves(run_dirs, out: Path) -> Path:
@@ -90,7 +117,7 @@ def plot_curves(run_dirs, out: Path) -> Path:
                     values.mean(0),
                     marker="o",
                     markersize=3,
-                    label=f"{label} ({len(series)} seed{'s' if len(series) > 1 else ''})",
+                    label=_with_seeds(label, len(series)),
                 )[0]
                 axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
         limit = _cost_limit(next(iter(algorithms.values()))[0][1])
@@ -134,6 +161,38 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
         axis.legend(fontsize=8)
         axis.set(title=f"{env}: training episode cost over four phases", ylabel="episode cost")
     return save_figure(figure, out / "training_cost_phases.png")
+
+
+def plot_dual(run_dirs, out: Path) -> Path | None:
+    """Per env (a row of panels), what the dual sees: the batch's risk estimate (the cost critic's ``Risk(s, a)``
+    on replay pairs) against the threshold d, and the dual weight kappa, mean and min-max band over seeds; None when
+    no run logs a dual. Beside the test cost of :func:`plot_curves` it tells a constraint the critic believes met
+    from one the policy meets."""
+    plt = pyplot()
+    groups = {
+        env: {label: runs for label, runs in algorithms.items() if len(read_scalar(runs[0][0], "loss/kappa")[0])}
+        for env, algorithms in _runs_by_env(run_dirs).items()
+    }
+    groups = {env: algorithms for env, algorithms in groups.items() if algorithms}
+    if not groups:
+        return None
+    figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
+    for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
+        for label, runs in algorithms.items():
+            for axis, name in zip(row, ("loss/risk", "loss/kappa"), strict=True):
+                series = [s for s in (read_scalar(run_dir, name) for run_dir, _ in runs) if len(s[0])]
+                frames, values = pool_seeds(series)
+                line = axis.plot(frames, values.mean(0), linewidth=1, label=_with_seeds(label, len(series)))[0]
+                axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
+        thresholds = sorted({threshold_of(config) for runs in algorithms.values() for _, config in runs})
+        for threshold in thresholds:
+            row[0].axhline(threshold, linestyle="--", color="black", label=f"threshold d = {threshold:.3g}")
+        row[0].set(title=f"{env}: risk estimate on replay pairs", xlabel="frames", ylabel="Risk(s, a)")
+        row[0].set_yscale("symlog", linthresh=1.0)  # d sits near 1-5; a resolved catastrophe mode near 10-100
+        row[1].set(title=f"{env}: dual weight", xlabel="frames", ylabel="kappa (mean over states)", yscale="log")
+        for axis in row:
+            axis.legend(fontsize=8)
+    return save_figure(figure, out / "dual.png")
 
 
 def pairs_along_episode(episode, pairs: int):
@@ -210,6 +269,7 @@ def main(argv=None) -> list[Path]:
             parser.error(f"{run_dir} is not a run directory (no config.yaml)")
     args.out.mkdir(parents=True, exist_ok=True)
     paths = [plot_curves(args.run_dirs, args.out), plot_training_cost_phases(args.run_dirs, args.out)]
+    paths += [p for p in [plot_dual(args.run_dirs, args.out)] if p]
     paths += [p for p in (plot_cost_distributions(run_dir, args.out, args.pairs) for run_dir in args.run_dirs) if p]
     return paths
 
