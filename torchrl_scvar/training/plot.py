@@ -67,7 +67,8 @@ def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
     groups = defaultdict(lambda: defaultdict(list))
     for run_dir in map(Path, run_dirs):
         config = OmegaConf.load(run_dir / "config.yaml")
-        groups[config.env][run_label(config.algorithm, OmegaConf.select(config, "loss.alpha"))].append((run_dir, config))
+        label = run_label(config.algorithm, OmegaConf.select(config, "loss.alpha"))
+        groups[config.env][label].append((run_dir, config))
     return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 
 
