@@ -303,6 +303,21 @@ def reading(rows: list[dict], limit: float, results: Path) -> list[str]:
     return out
 
 
+def longer_budget(rows: list[dict], frames: int = 1_000_000) -> list[str]:
+    """What OmniSafe's budget would cost here, from the training rates the cells measured."""
+    rates = [s["train_fps"] for s in rows if s["train_fps"]]
+    if not rates:
+        return []
+    hours = sorted(frames / rate / 3600 for rate in rates)
+    cells = len({s["label"] for s in rows}) * 3
+    return [
+        f"- A longer budget: at these rates (two cells sharing the 2 cores) a {frames // 1_000_000}M-frame cell, "
+        f"OmniSafe's budget, takes {hours[0]:.0f}-{hours[-1]:.0f} hours here, and {cells} such cells "
+        f"(3 seeds of each row) about {cells * sum(hours) / len(hours):.0f} core-hours. No GPU was lent to "
+        "measure one (`benchmarks/gpu_check.sh` is ready for a session that draws one)."
+    ]
+
+
 def _last_tenth(scalar) -> float | None:
     """The mean of a logged ``(frames, values)`` scalar over the last tenth of its frames; None if not logged."""
     frames, values = scalar
@@ -354,7 +369,7 @@ def report(results: Path, docs: Path) -> Path:
                 if fps
                 else f"| {label} | {len(group)} | {statistics.mean(returns):.1f} | {statistics.mean(costs):.1f} | | | |"
             )
-        lines += ["", *reading(rows, limit, results), ""]
+        lines += ["", *reading(rows, limit, results), *longer_budget(rows), ""]
     if summaries:
         images = docs.parent / "images"
         images.mkdir(parents=True, exist_ok=True)
