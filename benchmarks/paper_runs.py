@@ -20,6 +20,7 @@ import fnmatch
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -32,6 +33,7 @@ from torchrl_scvar.training.plot import run_label
 
 ROOT = Path(__file__).resolve().parents[1]
 CSV_LOGS = "logs/train/scalars"
+WALL_LOG = "wall_seconds.csv"
 KEPT_LOGS = (
     "eval/episode_reward",
     "eval/episode_cost",
@@ -133,7 +135,22 @@ def state_of(cell: Cell, runs: Path, results: Path) -> str:
     return "partial" if (run_dir_of(cell, runs) / "config.yaml").is_file() else "pending"
 
 
-def collect_results(cell: Cell, run_dir: Path, results: Path, wall_seconds: float) -> Path | None:
+def record_wall_time(run_dir: Path, fresh: bool, seconds: float) -> None:
+    """Add one process's wall time to its cell's log (``fresh,seconds`` per process; fresh: it started the run),
+    so a cell's wall time adds up over the sessions that stopped and resumed it."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / WALL_LOG, "a") as log:
+        log.write(f"{int(fresh)},{seconds:.1f}\n")
+
+
+def wall_time(run_dir: Path) -> tuple[float, bool]:
+    """``(seconds, complete)``: a cell's wall time over its logged processes; complete when the first of them started
+    the run (a cell begun before this log existed has only its later part)."""
+    processes = _read_csv(run_dir / WALL_LOG)
+    return sum(seconds for _, seconds in processes), bool(processes) and processes[0][0] == 1
+
+
+def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
     """Copy a finished run's small outputs to ``results/<cell>``; None if the run has not reached its budget."""
     updates = _read_csv(run_dir / CSV_LOGS / "train/updates.csv")
     if not updates or updates[-1][0] < cell.frames:
@@ -150,6 +167,7 @@ def collect_results(cell: Cell, run_dir: Path, results: Path, wall_seconds: floa
         name: _read_csv(run_dir / CSV_LOGS / f"eval/{name}.csv") for name in ("episode_reward", "episode_cost")
     }
     fps = _read_csv(run_dir / CSV_LOGS / "train/fps.csv")
+    wall_seconds, wall_complete = wall_time(run_dir)
     summary = {
         "cell": cell.name,
         "env": cell.env,
@@ -159,7 +177,8 @@ def collect_results(cell: Cell, run_dir: Path, results: Path, wall_seconds: floa
         "frames": cell.frames,
         "final_test_return": evaluation["episode_reward"][-1][1],
         "final_test_cost": evaluation["episode_cost"][-1][1],
-        "wall_seconds_this_session": wall_seconds,
+        "wall_seconds": wall_seconds,
+        "wall_seconds_complete": wall_complete,
         "train_fps": fps[-1][1] if fps else None,
         "commit": _git_commit(),
     }
@@ -192,23 +211,25 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
     while queue or running:
         while queue and len(running) < parallel and (deadline is None or time.monotonic() < deadline):
             cell = queue.pop(0)
+            fresh = not (run_dir_of(cell, runs) / "config.yaml").is_file()
             log = open(runs / f"{cell.name}.log", "a")  # noqa: SIM115 - closed when the process ends
             process = subprocess.Popen(command(cell, runs), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-            running[cell] = (process, log, time.monotonic())
+            running[cell] = (process, log, time.monotonic(), fresh)
             print(f"started {cell.name}", flush=True)
         if deadline is not None and time.monotonic() >= deadline:
             # Once per cell: a second SIGTERM means "stop now", which would skip the safe point's checkpoint.
-            for cell, (process, _, _) in running.items():
+            for cell, (process, *_) in running.items():
                 if process.poll() is None and cell not in signalled:
                     process.send_signal(signal.SIGTERM)
                     signalled.add(cell)
             queue.clear()
-        for cell, (process, log, started) in list(running.items()):
+        for cell, (process, log, started, fresh) in list(running.items()):
             if process.poll() is None:
                 continue
             log.close()
             del running[cell]
-            out = collect_results(cell, run_dir_of(cell, runs), results, time.monotonic() - started)
+            record_wall_time(run_dir_of(cell, runs), fresh, time.monotonic() - started)
+            out = collect_results(cell, run_dir_of(cell, runs), results)
             print(f"{'finished' if out else 'stopped'} {cell.name} (exit {process.returncode})", flush=True)
             if out:
                 print(_against_committed(cell, results), flush=True)
@@ -244,10 +265,11 @@ def run_on_ray(cells: list[Cell], runs: Path, results: Path, address: str) -> No
     def run_cell(cell: Cell) -> dict[str, str]:
         import tempfile
 
-        started = time.monotonic()
+        started, fresh = time.monotonic(), not (run_dir_of(cell, runs) / "config.yaml").is_file()
         subprocess.run(command(cell, runs), cwd=ROOT, check=False, capture_output=True)
+        record_wall_time(run_dir_of(cell, runs), fresh, time.monotonic() - started)
         with tempfile.TemporaryDirectory() as scratch:
-            out = collect_results(cell, run_dir_of(cell, runs), Path(scratch), time.monotonic() - started)
+            out = collect_results(cell, run_dir_of(cell, runs), Path(scratch))
             return (
                 {} if out is None else {str(p.relative_to(out)): p.read_text() for p in out.rglob("*") if p.is_file()}
             )
@@ -271,8 +293,6 @@ ANCHORS = {
 def reading(rows: list[dict], limit: float, results: Path) -> list[str]:
     """What one env's finished cells say, in words: each algorithm's final test cost against the limit, what its
     dual saw at the end (the critic's risk estimate against d, and kappa), and what the seeds do not allow yet."""
-    import statistics
-
     from omegaconf import OmegaConf
 
     from torchrl_scvar.training.plot import read_scalar, threshold_of
@@ -318,6 +338,13 @@ def longer_budget(rows: list[dict], frames: int = 1_000_000) -> list[str]:
     ]
 
 
+def _wall_hours(group: list[dict]) -> str:
+    """The seeds' mean wall time in hours; "≥" when some cell's time covers only its last part (cells begun before
+    the wall-time log)."""
+    hours = statistics.mean(s["wall_seconds"] for s in group) / 3600
+    return f"{'' if all(s['wall_seconds_complete'] for s in group) else '≥ '}{hours:.1f}"
+
+
 def _last_tenth(scalar) -> float | None:
     """The mean of a logged ``(frames, values)`` scalar over the last tenth of its frames; None if not logged."""
     frames, values = scalar
@@ -328,8 +355,6 @@ def _last_tenth(scalar) -> float | None:
 
 def report(results: Path, docs: Path) -> Path:
     """``docs/results.md`` and its figures, from the finished cells under ``results`` alone."""
-    import statistics
-
     from torchrl_scvar.envs import ENVS
     from torchrl_scvar.training.plot import main as plot_main
     from torchrl_scvar.training.plot import read_scalar
@@ -351,8 +376,8 @@ def report(results: Path, docs: Path) -> Path:
         lines += [f"Anchor, another budget: {ANCHORS[env]}." if env in ANCHORS else "", ""]
         lines += [
             "| algorithm | seeds | final test return (mean, min-max) | final test cost (mean, min-max) | runs over D |"
-            " evaluations over D (all seeds) | train frames/s |",
-            "|---|---|---|---|---|---|---|",
+            " evaluations over D (all seeds) | train frames/s | wall hours per run |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for label in sorted({s["label"] for s in rows}):
             group = [s for s in rows if s["label"] == label]
@@ -365,9 +390,7 @@ def report(results: Path, docs: Path) -> Path:
                 f"| {statistics.mean(costs):.1f} ({min(costs):.1f}-{max(costs):.1f}) "
                 f"| {sum(c > limit for c in costs)}/{len(costs)} "
                 f"| {sum(c > limit for c in evaluations)}/{len(evaluations)} "
-                f"| {statistics.mean(fps):.1f} |"
-                if fps
-                else f"| {label} | {len(group)} | {statistics.mean(returns):.1f} | {statistics.mean(costs):.1f} | | | |"
+                f"| {f'{statistics.mean(fps):.1f}' if fps else '-'} | {_wall_hours(group)} |"
             )
         lines += ["", *reading(rows, limit, results), *longer_budget(rows), ""]
     if summaries:

@@ -36,6 +36,16 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
         assert cell.label == run_label(cell.algorithm, alpha)
 
 
+def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):
+    paper_runs.record_wall_time(tmp_path / "cell", False, 30.0)
+    paper_runs.record_wall_time(tmp_path / "cell", False, 12.5)
+    assert paper_runs.wall_time(tmp_path / "cell") == (42.5, False)
+    paper_runs.record_wall_time(tmp_path / "fresh", True, 30.0)
+    paper_runs.record_wall_time(tmp_path / "fresh", False, 12.5)
+    assert paper_runs.wall_time(tmp_path / "fresh") == (42.5, True)
+    assert paper_runs.wall_time(tmp_path / "never") == (0, False)
+
+
 @pytest.mark.slow
 def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(paper_runs, "GRID", toy_grid())
@@ -50,6 +60,11 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     assert capsys.readouterr().out.count("done") == 2
     summary = json.loads((tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k" / "summary.json").read_text())
     assert summary["frames"] == 256 and summary["algorithm"] == "gmm_ssac"
+    # Its wall time adds up the stopped process and the one that finished it.
+    processes = (tmp_path / "runs" / "RiskToy-gmm_ssac-s0-0k" / paper_runs.WALL_LOG).read_text().splitlines()
+    assert len(processes) == 2 and processes[0].startswith("1,")
+    assert summary["wall_seconds_complete"] is True
+    assert summary["wall_seconds"] == pytest.approx(sum(float(line.split(",")[1]) for line in processes))
     shutil.rmtree(tmp_path / "runs")  # the report reads the committed results alone
     paper_runs.main(["report", *paths])
     text = (tmp_path / "docs" / "results.md").read_text()
