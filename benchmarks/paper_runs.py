@@ -310,10 +310,16 @@ def reading(rows: list[dict], limit: float, results: Path) -> list[str]:
         kappas = [_last_tenth(read_scalar(results / s["cell"], "loss/kappa")) for s in group]
         if all(r is not None for r in risks + kappas):
             threshold = threshold_of(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
+            risk = statistics.mean(risks)
             line += (
-                f" Over the last tenth of training its dual saw a risk estimate of {statistics.mean(risks):.2f} on "
-                f"replay pairs against d = {threshold:.3g}, with kappa {statistics.mean(kappas):.3g}."
+                f" Over the last tenth of training its dual saw a risk estimate of {risk:.2f} on replay pairs "
+                f"against d = {threshold:.3g}, with kappa {statistics.mean(kappas):.3g}"
             )
+            if cost > limit and risk <= threshold:
+                # The batch constraint (Eq. 22) averages the critic over replay states and the actions once taken
+                # there, not over the test policy's episodes: where the two disagree, the dual has stopped pushing.
+                line += ": the constraint was met in the critic's eyes while the test episodes were over D"
+            line += "."
         out.append(line)
     if min(Counter(s["label"] for s in rows).values()) < 3:
         out.append(
