@@ -319,6 +319,11 @@ def reading(rows: list[dict], limit: float, results: Path) -> list[str]:
                 # The batch constraint (Eq. 22) averages the critic over replay states and the actions once taken
                 # there, not over the test policy's episodes: where the two disagree, the dual has stopped pushing.
                 line += ": the constraint was met in the critic's eyes while the test episodes were over D"
+            elif risk > 2 * threshold:
+                line += (
+                    ": far above d, the constraint looked infeasible to the critic, so kappa kept growing (for SCVaR, "
+                    "a resolved cost mode above d: [What SCVaR constrains](losses.md#what-scvar-constrains))"
+                )
             line += "."
         out.append(line)
     if min(Counter(s["label"] for s in rows).values()) < 3:
