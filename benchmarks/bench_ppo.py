@@ -23,9 +23,14 @@ from torchrl_scvar.utils import configure_cpu_allocator
 OBSERVATION_DIM, ACTION_DIM = 11, 3
 
 
-def make_ppo_case(algorithm: str, device: torch.device, batch_size: int, minibatch: int, **kwargs):
+def make_ppo_case(
+    algorithm: str, device: torch.device, batch_size: int, minibatch: int, compiled_em: bool = True, **kwargs
+):
     """``(update, advantages)`` closures: one minibatch update, and ``compute_advantages`` on the whole batch (one
-    trajectory of ``batch_size`` random steps)."""
+    trajectory of ``batch_size`` random steps); a GMM critic's EM step compiled with ``compiled_em``, through the
+    recipes' ``compile`` section as they run it."""
+    from torchrl_scvar.training.factories import compile_update
+
     spec = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
     actor = make_actor(OBSERVATION_DIM, spec, return_log_prob=True)
     loss = make_safe_ppo_loss(
@@ -57,7 +62,8 @@ def make_ppo_case(algorithm: str, device: torch.device, batch_size: int, minibat
         if updater is not None:
             updater.step()
 
-    return update, advantages
+    eager = {"compile": False, "mode": None, "cudagraphs": False}
+    return compile_update({"compile": {**eager, "bellman_em": compiled_em}}, update, loss), advantages
 
 
 def main() -> None:
@@ -75,7 +81,13 @@ def main() -> None:
         f"# {describe_machine(device)}; glibc allocator tuned: {configure_cpu_allocator()}; minibatch "
         f"{args.minibatch}, batch {args.batch}, {args.epochs} epochs"
     )
-    cases = {"ppo": {}, "ppo_lag": {}, "gmm_sppo K=4": {"num_components": 4}, "gmm_sppo K=8": {"num_components": 8}}
+    cases = {
+        "ppo": {},
+        "ppo_lag": {},
+        "gmm_sppo K=4": {"num_components": 4},
+        "gmm_sppo K=8": {"num_components": 8},
+        "gmm_sppo K=4, compiled EM=False": {"num_components": 4, "compiled_em": False},
+    }
     closures = {
         name: make_ppo_case(name.split()[0], device, args.batch, args.minibatch, **kw) for name, kw in cases.items()
     }
