@@ -364,8 +364,55 @@ def _last_tenth(scalar) -> float | None:
     return float(values[frames >= 0.9 * frames.max()].mean())
 
 
+def critic_section(calibration: Path) -> list[str]:
+    """What each finished cell's critic saw (:mod:`benchmarks.critic_calibration`'s JSON files), as a table per
+    env, and where the dual's replay average hid a test policy over d."""
+    numbers = [json.loads(p.read_text()) for p in sorted(calibration.glob("*.json"))]
+    if not numbers:
+        return []
+    lines = [
+        "## What the cost critics saw",
+        "",
+        "`python -m benchmarks.critic_calibration` (then `report`): each finished cell's final critic along 5",
+        "deterministic test episodes, against the realized discounted cost-to-go G_t (at the steps where it is known:",
+        "the episode terminated, or 460+ steps were left before its time limit), and at 4096 pairs of its replay",
+        "buffer, where the batch dual (Eq. 22) averages it.",
+        "",
+        "| cell | test episode cost | realized G_t | critic's mean at (s, pi(s)) | risk at (s, pi(s)) |"
+        " test steps with risk > d | replay risk, stored actions | replay risk, policy's actions | d |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for n in numbers:
+        lines.append(
+            f"| {n['cell']} | {n['test_episode_cost']:.1f} | {n['test_realized_cost_to_go']:.2f} "
+            f"| {n['test_predicted_mean']:.2f} | {n['test_risk']:.2f} | {100 * n['test_risk_over_d']:.0f}% "
+            f"| {n['replay_risk_at_stored_actions']:.2f} | {n['replay_risk_at_policy_actions']:.2f} "
+            f"| {n['threshold']:.3g} |"
+        )
+    hidden = [n for n in numbers if n["replay_risk_at_stored_actions"] <= n["threshold"] < n["test_risk"]]
+    lines.append("")
+    if hidden:
+        lines += [
+            f"- In {len(hidden)} of {len(numbers)} cells ({', '.join(n['cell'] for n in hidden)}) the replay pairs'"
+            " mean risk was within d while the test policy's risk was over it: the batch dual saw its constraint met"
+            " on the replay's states (at the policy's actions too), and not on the test episodes' states.",
+        ]
+    under = [
+        n
+        for n in numbers
+        if 0 < n["test_realized_cost_to_go"] and n["test_predicted_mean"] < 0.75 * n["test_realized_cost_to_go"]
+    ]
+    if under:
+        lines.append(
+            f"- In {len(under)} cells ({', '.join(n['cell'] for n in under)}) the critic's expected cost return"
+            " along the test episodes was under 3/4 of the realized one."
+        )
+    return [*lines, ""]
+
+
 def report(results: Path, docs: Path) -> Path:
-    """``docs/results.md`` and its figures, from the finished cells under ``results`` alone."""
+    """``docs/results.md`` and its figures, from the finished cells under ``results`` alone (and what their critics
+    saw, from ``results/../critic_calibration`` where present)."""
     from torchrl_scvar.envs import ENVS
     from torchrl_scvar.training.plot import main as plot_main
     from torchrl_scvar.training.plot import read_scalar
@@ -412,6 +459,7 @@ def report(results: Path, docs: Path) -> Path:
                 target = images / f"results_{path.name}"
                 path.replace(target)
                 lines += [f"![{path.stem}](images/{target.name})", ""]
+    lines += critic_section(results.parent / "critic_calibration")
     lines += [
         "## Not run yet",
         "",

@@ -1,0 +1,152 @@
+"""Does a cell's cost critic see the cost its policy pays? For each finished cell of the paper grid whose checkpoint
+is still in the run directory, the final agent's critic is read along deterministic test episodes and at the states
+of its replay buffer:
+
+- on the test episodes, the realized discounted cost-to-go ``G_t = sum_k gamma^k c_{t+k}`` against the critic's
+  expected cost return and its risk at ``(s_t, pi(s_t))``, over the steps whose ``G_t`` is known (the episode ended
+  in a termination, or it had at least :data:`TAIL_STEPS` steps left before its time limit: ``gamma^460 < 0.01``);
+- at the replay pairs, the risk at the stored actions (what the batch dual of Eq. 22 averages) and at the policy's
+  actions.
+
+Gaps between these numbers say where a constraint that the dual believes met differs from the one the test
+episodes pay: a critic that underestimates the test policy's cost, or a replay average that dilutes it.
+
+    python -m benchmarks.critic_calibration [--cells 'HopperVelocity-*'] [--episodes 5]
+
+One JSON per cell in ``results/critic_calibration/``; ``python -m benchmarks.paper_runs report`` prints them in
+docs/results.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import tempfile
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+TAIL_STEPS = 460
+"""Steps before a time limit beyond which the unseen tail of ``G_t`` weighs less than 1% (gamma = 0.99)."""
+
+
+def discounted_cost_to_go(cost: torch.Tensor, gamma: float) -> torch.Tensor:
+    """``G_t = c_t + gamma G_{t+1}`` along one episode ``[T]``, with nothing after its last step."""
+    out, running = torch.empty_like(cost), torch.zeros((), dtype=cost.dtype)
+    for t in range(len(cost) - 1, -1, -1):
+        running = cost[t] + gamma * running
+        out[t] = running
+    return out
+
+
+def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 4096, seed: int = 12345) -> dict | None:
+    """The critic's numbers of one run directory (see the module docstring); None for a run without a cost
+    critic or without a checkpoint."""
+    from omegaconf import OmegaConf
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from torchrl_scvar.envs import make_env
+    from torchrl_scvar.mixture import mixture_moments
+    from torchrl_scvar.training.checkpoint import Checkpointer
+    from torchrl_scvar.training.config import resolve_settings
+    from torchrl_scvar.training.factories import make_replay_buffer, make_sac_loss
+
+    config = OmegaConf.load(run_dir / "config.yaml")
+    if Checkpointer(run_dir).latest() is None:
+        return None
+    settings = resolve_settings(config)
+    env = make_env(config.env, seed=seed, num_envs=1)
+    loss, actor = make_sac_loss(settings, env)
+    if loss.constraint is None:
+        env.close()
+        return None
+    with tempfile.TemporaryDirectory() as scratch:
+        replay = make_replay_buffer(config, scratch)
+        loss.load_state_dict(Checkpointer(run_dir).load(replay_buffer=replay)["agent"]["loss"])
+        replay_batch = replay.sample(min(replay_pairs, len(replay)))
+    gamma, threshold = float(config.gamma), settings.threshold
+    realized, predicted, risk, episode_costs, first = [], [], [], [], []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            data = env.rollout(settings.horizon, actor, break_when_any_done=True).reshape(-1)  # one copy: [T]
+            cost = data["next", "cost"].reshape(-1)
+            cost_to_go = discounted_cost_to_go(cost, gamma)
+            terminated = bool(data["next", "terminated"][-1])
+            steps_left = torch.arange(len(cost), 0, -1)
+            known = torch.ones_like(cost, dtype=torch.bool) if terminated else steps_left >= TAIL_STEPS
+            mean, _ = mixture_moments(*loss.cost_distribution(data))
+            realized.append(cost_to_go[known])
+            predicted.append(mean[known])
+            risk.append(loss.risk_of(data)[known])
+            episode_costs.append(float(cost.sum()))
+            if known[0]:
+                first.append((float(cost_to_go[0]), float(mean[0])))
+        risk_at_replay_actions = loss.risk_of(replay_batch)
+        actor(replay_batch)  # the policy's actions at the replay states, in place of the stored ones
+        risk_at_policy_actions = loss.risk_of(replay_batch)
+    env.close()
+    realized, predicted, risk = torch.cat(realized), torch.cat(predicted), torch.cat(risk)
+    return {
+        "run": run_dir.name,
+        "algorithm": config.algorithm,
+        "gamma": gamma,
+        "threshold": threshold,
+        "test_episodes": episodes,
+        "test_episode_cost": sum(episode_costs) / len(episode_costs),
+        "test_steps_known": len(realized),
+        "test_realized_cost_to_go": _mean(realized),
+        "test_predicted_mean": _mean(predicted),
+        "test_risk": _mean(risk),
+        "test_risk_over_d": _mean((risk > threshold).float()),
+        "initial_realized_cost_to_go": _mean(torch.tensor([r for r, _ in first])) if first else math.nan,
+        "initial_predicted_mean": _mean(torch.tensor([p for _, p in first])) if first else math.nan,
+        "replay_pairs": len(risk_at_replay_actions),
+        "replay_risk_at_stored_actions": _mean(risk_at_replay_actions),
+        "replay_risk_at_policy_actions": _mean(risk_at_policy_actions),
+    }
+
+
+def _mean(values: torch.Tensor) -> float:
+    return float(values.float().mean()) if values.numel() else math.nan
+
+
+def main(argv=None) -> list[Path]:
+    import fnmatch
+
+    from benchmarks.paper_runs import GRID
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cells", nargs="*", default=[], help="glob patterns of cell names (default: all)")
+    parser.add_argument("--episodes", type=int, default=5)
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
+    parser.add_argument("--results", type=Path, default=ROOT / "results" / "paper")
+    parser.add_argument("--out", type=Path, default=ROOT / "results" / "critic_calibration")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    written = []
+    for cell in GRID.cells:
+        if args.cells and not any(fnmatch.fnmatch(cell.name, p) for p in args.cells):
+            continue
+        if not (args.results / cell.name / "summary.json").is_file() or not (args.runs / cell.name).is_dir():
+            continue  # only finished cells, and only where their checkpoint is
+        numbers = calibrate(args.runs / cell.name, args.episodes)
+        if numbers is None:
+            continue
+        numbers |= {"cell": cell.name, "label": cell.label}
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / f"{cell.name}.json"
+        path.write_text(json.dumps(numbers, indent=2) + "\n")
+        written.append(path)
+        print(
+            f"{cell.name}: test cost-to-go {numbers['test_realized_cost_to_go']:.2f}, critic's mean "
+            f"{numbers['test_predicted_mean']:.2f}, risk {numbers['test_risk']:.2f} (d = {numbers['threshold']:.3g}); "
+            f"replay risk {numbers['replay_risk_at_stored_actions']:.2f}",
+            flush=True,
+        )
+    return written
+
+
+if __name__ == "__main__":
+    main()

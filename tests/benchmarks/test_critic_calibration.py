@@ -1,0 +1,41 @@
+"""What a cell's cost critic saw: the realized cost-to-go, and the critic read along test episodes and replay."""
+
+import json
+import math
+
+import pytest
+import torch
+
+import benchmarks.critic_calibration as critic_calibration
+import benchmarks.paper_runs as paper_runs
+from recipes.sac_scvar import train
+from tests.training.helpers import toy_config
+
+
+def test_the_cost_to_go_is_the_discounted_sum_of_the_costs_ahead():
+    cost = torch.rand(40, generator=torch.Generator().manual_seed(0)).round()
+    gamma = 0.9
+    direct = torch.tensor([sum(gamma**k * float(c) for k, c in enumerate(cost[t:])) for t in range(len(cost))])
+    assert torch.allclose(critic_calibration.discounted_cost_to_go(cost, gamma), direct, atol=1e-5)
+
+
+def test_a_cells_critic_is_read_along_test_episodes_and_at_its_replay_pairs(tmp_path, monkeypatch):
+    runs, results = tmp_path / "runs", tmp_path / "results" / "paper"
+    grid = paper_runs.Grid(
+        tuple(paper_runs.Cell("RiskToy", algorithm, 0, 256, (), algorithm) for algorithm in ("sac", "sac_lag"))
+    )
+    for cell in grid.cells:
+        train(toy_config(runs / cell.name, f"algorithm={cell.algorithm}"))
+        (results / cell.name).mkdir(parents=True)
+        (results / cell.name / "summary.json").write_text("{}")
+    out = tmp_path / "results" / "critic_calibration"
+    monkeypatch.setattr(paper_runs, "GRID", grid)
+    written = critic_calibration.main(["--runs", str(runs), "--results", str(results), "--out", str(out)])
+    assert [path.name for path in written] == ["RiskToy-sac_lag-s0-0k.json"]  # sac has no cost critic
+    numbers = json.loads(written[0].read_text())
+    assert numbers["test_steps_known"] > 0 and numbers["replay_pairs"] > 0
+    assert all(math.isfinite(v) for v in numbers.values() if isinstance(v, float))
+    # SAC-Lag's risk is the expectation: its risk and its mean are one number.
+    assert numbers["test_risk"] == pytest.approx(numbers["test_predicted_mean"])
+    section = "\n".join(paper_runs.critic_section(out))
+    assert "| RiskToy-sac_lag-s0-0k |" in section
