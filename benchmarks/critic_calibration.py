@@ -11,10 +11,11 @@ of its replay buffer:
 Gaps between these numbers say where a constraint that the dual believes met differs from the one the test
 episodes pay: a critic that underestimates the test policy's cost, or a replay average that dilutes it.
 
-    python -m benchmarks.critic_calibration [--cells 'HopperVelocity-*'] [--episodes 5]
+    python -m benchmarks.critic_calibration [--cells 'HopperVelocity-*']   # again, for finished cells
 
-One JSON per cell in ``results/critic_calibration/``; ``python -m benchmarks.paper_runs report`` prints them in
-docs/results.md.
+``paper_runs`` runs it as each cell finishes, into the cell's ``results/paper/<cell>/critic.json``; this command
+(re)writes it for finished cells whose checkpoint is still in the run directory, and
+``python -m benchmarks.paper_runs report`` prints them in docs/results.md.
 """
 
 from __future__ import annotations
@@ -41,9 +42,9 @@ def discounted_cost_to_go(cost: torch.Tensor, gamma: float) -> torch.Tensor:
     return out
 
 
-def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 4096, seed: int = 12345) -> dict | None:
+def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed: int = 12345) -> dict | None:
     """The critic's numbers of one run directory (see the module docstring); None for a run without a cost
-    critic or without a checkpoint."""
+    critic or without a checkpoint. Sets torch to one intra-op thread, as the cells run."""
     from omegaconf import OmegaConf
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -53,6 +54,8 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 4096, seed: 
     from torchrl_scvar.training.config import resolve_settings
     from torchrl_scvar.training.factories import make_replay_buffer, make_sac_loss
 
+    torch.set_num_threads(1)
+    torch.manual_seed(seed)  # the replay pairs drawn
     config = OmegaConf.load(run_dir / "config.yaml")
     if Checkpointer(run_dir).latest() is None:
         return None
@@ -113,32 +116,22 @@ def _mean(values: torch.Tensor) -> float:
 
 
 def main(argv=None) -> list[Path]:
-    import fnmatch
-
-    from benchmarks.paper_runs import GRID
+    from benchmarks.paper_runs import GRID, write_critic_calibration
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cells", nargs="*", default=[], help="glob patterns of cell names (default: all)")
-    parser.add_argument("--episodes", type=int, default=5)
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
     parser.add_argument("--results", type=Path, default=ROOT / "results" / "paper")
-    parser.add_argument("--out", type=Path, default=ROOT / "results" / "critic_calibration")
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
     written = []
-    for cell in GRID.cells:
-        if args.cells and not any(fnmatch.fnmatch(cell.name, p) for p in args.cells):
-            continue
+    for cell in GRID.select(args.cells):
         if not (args.results / cell.name / "summary.json").is_file() or not (args.runs / cell.name).is_dir():
             continue  # only finished cells, and only where their checkpoint is
-        numbers = calibrate(args.runs / cell.name, args.episodes)
-        if numbers is None:
+        path = write_critic_calibration(cell, args.runs / cell.name, args.results / cell.name)
+        if path is None:
             continue
-        numbers |= {"cell": cell.name, "label": cell.label}
-        args.out.mkdir(parents=True, exist_ok=True)
-        path = args.out / f"{cell.name}.json"
-        path.write_text(json.dumps(numbers, indent=2) + "\n")
         written.append(path)
+        numbers = json.loads(path.read_text())
         print(
             f"{cell.name}: test cost-to-go {numbers['test_realized_cost_to_go']:.2f}, critic's mean "
             f"{numbers['test_predicted_mean']:.2f}, risk {numbers['test_risk']:.2f} (d = {numbers['threshold']:.3g}); "

@@ -34,6 +34,7 @@ from torchrl_scvar.training.plot import run_label
 ROOT = Path(__file__).resolve().parents[1]
 CSV_LOGS = "logs/train/scalars"
 WALL_LOG = "wall_seconds.csv"
+CRITIC_FILE = "critic.json"
 KEPT_LOGS = (
     "eval/episode_reward",
     "eval/episode_cost",
@@ -183,7 +184,21 @@ def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
         "commit": _git_commit(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_critic_calibration(cell, run_dir, out)
     return out
+
+
+def write_critic_calibration(cell: Cell, run_dir: Path, out: Path) -> Path | None:
+    """``out/critic.json``: what the finished cell's cost critic saw (:mod:`benchmarks.critic_calibration`), read
+    while its checkpoint is at hand; None for a cell without a cost critic."""
+    from benchmarks.critic_calibration import calibrate
+
+    numbers = calibrate(run_dir)
+    if numbers is None:
+        return None
+    path = out / CRITIC_FILE
+    path.write_text(json.dumps({"cell": cell.name, "label": cell.label or cell.algorithm, **numbers}, indent=2) + "\n")
+    return path
 
 
 def _read_csv(path: Path) -> list[tuple[float, float]]:
@@ -364,18 +379,18 @@ def _last_tenth(scalar) -> float | None:
     return float(values[frames >= 0.9 * frames.max()].mean())
 
 
-def critic_section(calibration: Path) -> list[str]:
-    """What each finished cell's critic saw (:mod:`benchmarks.critic_calibration`'s JSON files), as a table per
-    env, and where the dual's replay average hid a test policy over d."""
-    numbers = [json.loads(p.read_text()) for p in sorted(calibration.glob("*.json"))]
+def critic_section(results: Path) -> list[str]:
+    """What each finished cell's critic saw (its ``critic.json``), as a table, and where the dual's replay average
+    hid a test policy over d."""
+    numbers = [json.loads(p.read_text()) for p in sorted(results.glob(f"*/{CRITIC_FILE}"))]
     if not numbers:
         return []
     lines = [
         "## What the cost critics saw",
         "",
-        "`python -m benchmarks.critic_calibration` (then `report`): each finished cell's final critic along 5",
+        "Each finished cell's final critic (`benchmarks/critic_calibration.py`, run as the cell finishes) along 5",
         "deterministic test episodes, against the realized discounted cost-to-go G_t (at the steps where it is known:",
-        "the episode terminated, or 460+ steps were left before its time limit), and at 4096 pairs of its replay",
+        "the episode terminated, or 460+ steps were left before its time limit), and at 16384 pairs of its replay",
         "buffer, where the batch dual (Eq. 22) averages it.",
         "",
         "| cell | test episode cost | realized G_t | critic's mean at (s, pi(s)) | risk at (s, pi(s)) |"
@@ -411,8 +426,7 @@ def critic_section(calibration: Path) -> list[str]:
 
 
 def report(results: Path, docs: Path) -> Path:
-    """``docs/results.md`` and its figures, from the finished cells under ``results`` alone (and what their critics
-    saw, from ``results/../critic_calibration`` where present)."""
+    """``docs/results.md`` and its figures, from the finished cells under ``results`` alone."""
     from torchrl_scvar.envs import ENVS
     from torchrl_scvar.training.plot import main as plot_main
     from torchrl_scvar.training.plot import read_scalar
@@ -459,7 +473,7 @@ def report(results: Path, docs: Path) -> Path:
                 target = images / f"results_{path.name}"
                 path.replace(target)
                 lines += [f"![{path.stem}](images/{target.name})", ""]
-    lines += critic_section(results.parent / "critic_calibration")
+    lines += critic_section(results)
     lines += [
         "## Not run yet",
         "",

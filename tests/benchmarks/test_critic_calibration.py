@@ -28,14 +28,13 @@ def test_a_cells_critic_is_read_along_test_episodes_and_at_its_replay_pairs(tmp_
         train(toy_config(runs / cell.name, f"algorithm={cell.algorithm}"))
         (results / cell.name).mkdir(parents=True)
         (results / cell.name / "summary.json").write_text("{}")
-    out = tmp_path / "results" / "critic_calibration"
     monkeypatch.setattr(paper_runs, "GRID", grid)
-    written = critic_calibration.main(["--runs", str(runs), "--results", str(results), "--out", str(out)])
-    assert [path.name for path in written] == ["RiskToy-sac_lag-s0-0k.json"]  # sac has no cost critic
+    written = critic_calibration.main(["--runs", str(runs), "--results", str(results)])
+    assert written == [results / "RiskToy-sac_lag-s0-0k" / "critic.json"]  # sac has no cost critic
     numbers = json.loads(written[0].read_text())
     assert numbers["test_steps_known"] > 0 and numbers["replay_pairs"] > 0
     assert all(math.isfinite(v) for v in numbers.values() if isinstance(v, float))
     # SAC-Lag's risk is the expectation: its risk and its mean are one number.
     assert numbers["test_risk"] == pytest.approx(numbers["test_predicted_mean"])
-    section = "\n".join(paper_runs.critic_section(out))
+    section = "\n".join(paper_runs.critic_section(results))
     assert "| RiskToy-sac_lag-s0-0k |" in section

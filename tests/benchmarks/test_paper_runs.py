@@ -73,6 +73,8 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     assert (tmp_path / "docs" / "images" / "results_dual.png").is_file()
     assert "- gmm_ssac: " in text and "its dual saw a risk estimate of" in text
     assert "a 1M-frame cell, OmniSafe's budget, takes" in text
+    # What each cell's critic saw, read as it finished.
+    assert "| RiskToy-gmm_ssac-s0-0k |" in text and "| RiskToy-sac_lag-s0-0k |" in text
     # The evaluations over D, counted from the cell's committed test costs.
     from torchrl_scvar.envs import ENVS
     from torchrl_scvar.training.plot import read_scalar
