@@ -32,6 +32,7 @@ from pathlib import Path
 from torchrl_scvar.training.plot import run_label
 
 ROOT = Path(__file__).resolve().parents[1]
+COMMITTED = ROOT / "results" / "paper"
 CSV_LOGS = "logs/train/scalars"
 WALL_LOG = "wall_seconds.csv"
 CRITIC_FILE = "critic.json"
@@ -247,26 +248,27 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
             out = collect_results(cell, run_dir_of(cell, runs), results)
             print(f"{'finished' if out else 'stopped'} {cell.name} (exit {process.returncode})", flush=True)
             if out:
-                print(_against_committed(cell, results), flush=True)
+                print(_against_committed(cell, run_dir_of(cell, runs), results), flush=True)
         time.sleep(1)
 
 
-def _against_committed(cell: Cell, results: Path) -> str:
-    """The cell's final test return and cost beside the other seeds' committed results of its row."""
+def _against_committed(cell: Cell, run_dir: Path, results: Path) -> str:
+    """The finished cell's final test return and cost beside the committed results of its row (every seed but
+    itself), and its curves drawn into its run directory."""
+    from torchrl_scvar.training.plot import plot_curves
+
     mine = json.loads((results / cell.name / "summary.json").read_text())
-    others = [
+    row = f"{cell.env}-{cell.label or cell.algorithm}-s*-{cell.frames // 1000}k/summary.json"
+    committed = [
         json.loads(p.read_text())
-        for p in results.glob(f"{cell.env}-{cell.label or cell.algorithm}-s*-{cell.frames // 1000}k/summary.json")
-        if p.parent.name != cell.name
+        for p in sorted(COMMITTED.glob(row))
+        if p.parent.resolve() != (results / cell.name).resolve()
     ]
     text = f"  final test return {mine['final_test_return']:.1f}, cost {mine['final_test_cost']:.1f}"
-    if others:
-        returns = [o["final_test_return"] for o in others]
-        costs = [o["final_test_cost"] for o in others]
-        text += f"; the row's other seeds: return {sum(returns) / len(returns):.1f}, cost {sum(costs) / len(costs):.1f}"
-    return (
-        text + f"\n  its curves: {results / cell.name / CSV_LOGS}/eval (report: python -m benchmarks.paper_runs report)"
-    )
+    if committed:
+        seeds = ", ".join(f"s{o['seed']} {o['final_test_return']:.1f} / {o['final_test_cost']:.1f}" for o in committed)
+        text += f"; committed results of its row (return / cost): {seeds}"
+    return text + f"\n  its curves: {plot_curves([results / cell.name], run_dir)}"
 
 
 def run_on_ray(cells: list[Cell], runs: Path, results: Path, address: str) -> None:
@@ -502,7 +504,7 @@ def main(argv=None) -> None:
     parser.add_argument("--stop-after", type=float, default=None, help="minutes; then running cells checkpoint")
     parser.add_argument("--ray", default=None, help="a Ray cluster address ('auto'): one cell per task")
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
-    parser.add_argument("--results", type=Path, default=ROOT / "results" / "paper")
+    parser.add_argument("--results", type=Path, default=COMMITTED)
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results.md")
     args = parser.parse_args(argv)
     cells = GRID.select(args.cells)
@@ -511,7 +513,12 @@ def main(argv=None) -> None:
             print(f"{state_of(cell, args.runs, args.results):8s} {cell.name}")
     elif args.action == "run":
         pending = [cell for cell in cells if state_of(cell, args.runs, args.results) != "done"]
-        if args.ray:
+        if not pending:
+            print(
+                f"nothing to run: the {len(cells)} selected cells are done under {args.results} (their "
+                "summary.json); `--results DIR` runs them again into DIR, beside the committed results"
+            )
+        elif args.ray:
             run_on_ray(pending, args.runs, args.results, args.ray)
         else:
             run_local(pending, args.runs, args.results, args.parallel, args.stop_after)

@@ -3,6 +3,7 @@
 import json
 import shutil
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -56,6 +57,9 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     paper_runs.main(["status", *paths])
     assert "done" not in capsys.readouterr().out
     paper_runs.main(["run", "--parallel", "2", *paths])
+    finished = capsys.readouterr().out
+    curves = [line.split("its curves: ")[1] for line in finished.splitlines() if "its curves: " in line]
+    assert len(curves) == 2 and all(Path(path).is_file() for path in curves)
     paper_runs.main(["status", *paths])
     assert capsys.readouterr().out.count("done") == 2
     summary = json.loads((tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k" / "summary.json").read_text())
@@ -99,3 +103,12 @@ def test_a_stop_sends_one_sigterm_so_the_cell_reaches_its_safe_point(tmp_path, m
     cell = toy_grid().cells[0]
     paper_runs.run_local([cell], tmp_path / "runs", tmp_path / "results", parallel=1, stop_after=0.01)
     assert f"stopped {cell.name} (exit 1)" in capsys.readouterr().out
+
+
+def test_a_run_of_done_cells_says_so_and_how_to_run_them_again(tmp_path, capsys):
+    cell = paper_runs.GRID.cells[0]
+    (tmp_path / "results" / cell.name).mkdir(parents=True)
+    (tmp_path / "results" / cell.name / "summary.json").write_text("{}")
+    paths = ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
+    paper_runs.main(["run", "--cells", cell.name, *paths])
+    assert "nothing to run" in capsys.readouterr().out and not (tmp_path / "runs").exists()
