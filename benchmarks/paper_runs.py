@@ -184,8 +184,12 @@ def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
         "train_fps": fps[-1][1] if fps else None,
         "commit": _git_commit(),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     write_critic_calibration(cell, run_dir, out)
+    # Last, and whole or not at all: a summary marks the cell done, so a stop before it leaves the cell to be
+    # collected again.
+    partial = out / "summary.json.partial"
+    partial.write_text(json.dumps(summary, indent=2) + "\n")
+    partial.replace(out / "summary.json")
     return out
 
 
