@@ -421,12 +421,13 @@ def critic_section(results: Path) -> list[str]:
     under = [
         n
         for n in numbers
-        if 0 < n["test_realized_cost_to_go"] and n["test_predicted_mean"] < 0.75 * n["test_realized_cost_to_go"]
+        if n["threshold"] < n["test_realized_cost_to_go"]
+        and n["test_predicted_mean"] < 0.75 * n["test_realized_cost_to_go"]
     ]
     if under:
         lines.append(
             f"- In {len(under)} cells ({', '.join(n['cell'] for n in under)}) the critic's expected cost return"
-            " along the test episodes was under 3/4 of the realized one."
+            " along the test episodes was under 3/4 of the realized one, which was over d."
         )
     return [*lines, ""]
 
