@@ -370,6 +370,31 @@ def longer_budget(rows: list[dict], frames: int = 1_000_000) -> list[str]:
     ]
 
 
+def left_to_run(pending: list[str], summaries: list[dict]) -> list[str]:
+    """The grid's cells without a result, per env, with their cost in core-hours at the finished cells' median
+    training rate (each cell runs on one core)."""
+    rates = [s["train_fps"] for s in summaries if s["train_fps"]]
+    cells = {cell.name: cell for cell in GRID.cells}
+    if not rates:
+        return [f"{len(pending)} cells of the grid have no result: `python -m benchmarks.paper_runs status`."]
+    rate = statistics.median(rates)
+    hours = Counter()
+    for name in pending:
+        hours[cells[name].env] += cells[name].frames / rate / 3600
+    return [
+        f"Cells of the grid without a result, at the finished cells' median training rate of {rate:.0f} frames/s",
+        "(one core each, two sharing this 2-core machine; envs not run yet are assumed to train as fast):",
+        "`python -m benchmarks.paper_runs status` lists them.",
+        "",
+        "| env | cells left | core-hours (about) |",
+        "|---|---|---|",
+        *(
+            f"| {env} | {count} | {hours[env]:.0f} |"
+            for env, count in sorted(Counter(cells[name].env for name in pending).items())
+        ),
+    ]
+
+
 def _wall_hours(group: list[dict]) -> str:
     """The seeds' mean wall time in hours; "≥" when some cell's time covers only its last part (cells begun before
     the wall-time log)."""
@@ -484,16 +509,7 @@ def report(results: Path, docs: Path) -> Path:
     lines += [
         "## Not run yet",
         "",
-        "Cells of the grid without a result (each about an hour of one core here: 31-37 frames/s after the",
-        "warm-up on an idle machine, ~16 when the cores are shared with other runs; two run in parallel on this",
-        "2-core machine): `python -m benchmarks.paper_runs status` lists them.",
-        "",
-        "| env | cells left | core-hours (about) |",
-        "|---|---|---|",
-        *(
-            f"| {env} | {count} | {count} |"
-            for env, count in sorted(Counter(name.split("-")[0] for name in pending).items())
-        ),
+        *left_to_run(pending, summaries),
         "",
     ]
     docs.parent.mkdir(parents=True, exist_ok=True)
