@@ -60,11 +60,10 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
     if Checkpointer(run_dir).latest() is None:
         return None
     settings = resolve_settings(config)
+    if settings.algorithm.cost_critic is None:  # from the preset table, before building env and networks
+        return None
     env = make_env(config.env, seed=seed, num_envs=1)
     loss, actor = make_sac_loss(settings, env)
-    if loss.constraint is None:
-        env.close()
-        return None
     with tempfile.TemporaryDirectory() as scratch:
         replay = make_replay_buffer(config, scratch)
         loss.load_state_dict(Checkpointer(run_dir).load(replay_buffer=replay)["agent"]["loss"])
