@@ -11,6 +11,7 @@ from torchrl_scvar import (
     mixture_statistics,
     wasserstein1_to_samples,
 )
+from torchrl_scvar.mixture import SAMPLING_METHODS
 
 f64 = torch.float64
 
@@ -197,12 +198,20 @@ def test_components_started_far_from_the_data_die_and_only_one_fits():
 # --- the module ---------------------------------------------------------------------------------------------------
 
 
-def test_the_compiled_em_step_gives_the_eager_targets():
-    mixture = (torch.randn(64, 4) + 2, torch.rand(64, 4) + 0.05, torch.softmax(3 * torch.randn(64, 4), -1))
-    next_mixture = (torch.randn(64, 4) + 2, torch.rand(64, 4) + 0.05, torch.softmax(3 * torch.randn(64, 4), -1))
+@pytest.mark.parametrize("method", SAMPLING_METHODS)
+@pytest.mark.parametrize("num_components", [1, 4])
+def test_compiled_bellman_em_gives_the_eager_targets(method, num_components):
+    # The compiled path has its own sampling and EM code (written for inductor's fusion): same draws, same targets.
+    # A component far from every sample (no responsibility) keeps its parameters in both.
+    shape = (64, num_components)
+    mixture = (torch.randn(shape) + 2, torch.rand(shape) + 0.05, torch.softmax(3 * torch.randn(shape), -1))
+    mixture[0][:8, -1] = 1e3
+    next_mixture = (torch.randn(shape) + 2, torch.rand(shape) + 0.05, torch.softmax(3 * torch.randn(shape), -1))
     args = (*mixture, *next_mixture, torch.rand(64), torch.rand(64) < 0.2)
     targets = [
-        bellman_em_target(*args, em_iters=2, generator=torch.Generator().manual_seed(1), compiled_em=compiled)
+        bellman_em_target(
+            *args, em_iters=2, method=method, generator=torch.Generator().manual_seed(1), compiled_em=compiled
+        )
         for compiled in (False, True)
     ]
     for eager, compiled in zip(*targets, strict=True):

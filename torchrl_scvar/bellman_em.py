@@ -20,8 +20,11 @@ from torchrl_scvar._validation import (
 from torchrl_scvar.mixture import (
     DEFAULT_MIN_SCALE,
     SAMPLING_METHODS,
+    _block_noise,
     _em_step,
+    _em_step_for_compile,
     _sample_blocks,
+    _sample_blocks_for_compile,
     _sample_mixture,
     component_counts,
 )
@@ -76,9 +79,9 @@ def bellman_em_target(
         generator: optional random generator.
         method: sampling method, see :func:`~torchrl_scvar.mixture.sample_mixture`.
         min_scale: scale floor of EM.
-        compiled_em: run the EM iterations through ``torch.compile`` (fused kernels): the same results up to
-            float rounding, the EM step about 2x faster on CPU (the whole target 2.9 -> 2.2 ms at B = 256, M = 500,
-            K = 4); the first call of each input shape compiles.
+        compiled_em: run Bellman-EM through ``torch.compile``, all but the random draws: the same draws and the
+            same targets up to float rounding, about 2x faster on CPU (B = 256, M = 500, K = 4: docs/benchmarks.md);
+            the first call of each input shape compiles.
 
     Returns:
         ``(loc, scale, weight)`` of the target mixtures, ``[*batch, K]`` each.
@@ -103,36 +106,62 @@ def bellman_em_target(
         current = _sample_mixture(loc, scale, weight, num_current, generator, method)
         bootstrap = _sample_mixture(next_loc, next_scale, next_weight, num_bellman, generator, method)
         samples = torch.cat([current, torch.addcmul(cost, bootstrap, live, value=gamma)], dim=-1)
-    else:
-        # The sampling operator on the current mixture and on the Bellman-mapped target mixture
-        # N(c + gamma mu', (gamma sigma')^2) (a point mass at c when terminal), drawn in one pass.
-        samples = _sample_blocks(
-            torch.cat([loc, torch.addcmul(cost, next_loc, live, value=gamma)], dim=-1),
-            torch.cat([scale, next_scale * (gamma * live)], dim=-1),
-            torch.cat([component_counts(weight, num_current), component_counts(next_weight, num_bellman)], dim=-1),
-            num_samples,
-            generator,
-            stratified=method == "stratified",
-        )
-    step = _compiled_em_step if compiled_em else _em_step
+        fit = _compiled(_fit_for_compile) if compiled_em else _fit
+        return fit(samples, loc, scale, weight, em_iters, min_scale)
+    blocks = (loc, scale, weight, next_loc, next_scale, next_weight, cost, live, gamma, num_current, num_bellman)
+    if not compiled_em:
+        samples = _sample_blocks(*_bellman_blocks(*blocks), num_samples, generator, stratified=method == "stratified")
+        return _fit(samples, loc, scale, weight, em_iters, min_scale)
+    # Only the draws stay eager (inductor's random generator is slower on this CPU and draws other numbers); the
+    # blocks, the slots and the EM iterations fuse into a few loops over the rows.
+    stratified_counts = _bellman_blocks(*blocks)[2] if method == "stratified" else None
+    noise = _block_noise(batch_shape, num_samples, generator, loc.dtype, loc.device, stratified_counts)
+    return _compiled(_bellman_fit_for_compile)(*blocks, noise, em_iters, min_scale)
+
+
+def _bellman_blocks(loc, scale, weight, next_loc, next_scale, next_weight, cost, live, gamma, num_current, num_bellman):
+    """``(loc, scale, counts)`` ``[*batch, 2K]`` of the blocks that the sampling operator draws from: the current
+    mixture and the Bellman-mapped target mixture ``N(c + gamma mu', (gamma sigma')^2)`` (a point mass at c when
+    terminal), with ``M1`` and ``M2`` samples shared over their components (Eq. 11)."""
+    return (
+        torch.cat([loc, torch.addcmul(cost, next_loc, live, value=gamma)], dim=-1),
+        torch.cat([scale, next_scale * (gamma * live)], dim=-1),
+        torch.cat([component_counts(weight, num_current), component_counts(next_weight, num_bellman)], dim=-1),
+    )
+
+
+def _fit(samples, loc, scale, weight, em_iters, min_scale):
     for _ in range(em_iters):
-        loc, scale, weight = step(samples, loc, scale, weight, None, min_scale)
+        loc, scale, weight = _em_step(samples, loc, scale, weight, None, min_scale)
     return loc, scale, weight
 
 
-_COMPILED_EM_STEP = None
+def _fit_for_compile(samples, loc, scale, weight, em_iters, min_scale):
+    for _ in range(em_iters):
+        loc, scale, weight = _em_step_for_compile(samples, loc, scale, weight, min_scale)
+    return loc, scale, weight
 
 
-def _compiled_em_step(*args):
-    """The EM step through ``torch.compile``, made at the first call (importing the compiler costs ~2 s). Inductor
-    fuses its dozen elementwise passes over the ``[B, K, M]`` responsibilities into a few loops: on CPU that halves
-    its time, and saves more inside an update, whose matmuls have pushed that buffer out of cache
-    (docs/benchmarks.md). Sampling stays eager: compiled, it was slower. Static shapes: each input shape gets
-    kernels of its own (shape-generic ones, which torch makes after a second shape by default, were slower)."""
-    global _COMPILED_EM_STEP
-    if _COMPILED_EM_STEP is None:
-        _COMPILED_EM_STEP = torch.compile(_em_step, dynamic=False)
-    return _COMPILED_EM_STEP(*args)
+def _bellman_fit_for_compile(*blocks_noise_iters_floor):
+    """Bellman-EM for ``torch.compile``: the arguments of :func:`_bellman_blocks`, then the slots' standard-normal
+    ``noise`` ``[*batch, M]`` (:func:`_block_noise`), ``em_iters`` and ``min_scale``."""
+    *blocks, noise, em_iters, min_scale = blocks_noise_iters_floor
+    samples = _sample_blocks_for_compile(*_bellman_blocks(*blocks), noise)
+    return _fit_for_compile(samples, *blocks[:3], em_iters, min_scale)
+
+
+_COMPILED = {}
+
+
+def _compiled(function):
+    """``function`` through ``torch.compile``, made at its first call (importing the compiler costs ~2 s). On CPU
+    inductor fuses the dozen elementwise passes of the sampling operator and the EM step into a few loops over the
+    rows, which halves Bellman-EM's time, and saves more inside an update, whose matmuls have pushed the buffers of
+    eager out of cache (docs/benchmarks.md). Static shapes: each input shape gets kernels of its own
+    (shape-generic ones, which torch makes after a second shape by default, were slower)."""
+    if function not in _COMPILED:
+        _COMPILED[function] = torch.compile(function, dynamic=False)
+    return _COMPILED[function]
 
 
 class BellmanEMEstimator(TensorDictModuleBase):

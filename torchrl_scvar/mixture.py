@@ -136,26 +136,49 @@ def _sample_blocks(loc, scale, counts, num_samples, generator, stratified):
     ``loc``, ``scale``, ``counts``: ``[*batch, J]``, counts summing to ``num_samples`` over the last axis.
     Returns ``[*batch, num_samples]``.
     """
-    batch_shape, device, dtype = loc.shape[:-1], loc.device, loc.dtype
-    flat_counts = counts.flatten()
-    total = batch_shape.numel() * num_samples
-
-    def per_slot(*values: Tensor) -> list[Tensor]:
-        # One value per row, repeated along it: each result is contiguous, which the elementwise ops after prefer.
-        table = torch.stack([value.to(dtype).flatten() for value in values])
-        repeated = torch.repeat_interleave(table, flat_counts, dim=1, output_size=total)
-        return [row.view(*batch_shape, num_samples) for row in repeated]
-
-    if stratified:
-        mean, spread, first, size = per_slot(loc, scale, counts.cumsum(-1) - counts, counts)
-        position = torch.arange(num_samples, device=device, dtype=dtype) - first
-        jitter = torch.rand(*batch_shape, num_samples, generator=generator, device=device, dtype=dtype)
-        tiny = torch.finfo(dtype).eps
-        noise = torch.special.ndtri(((position + jitter) / size).clamp_(tiny, 1 - tiny))
-    else:
-        mean, spread = per_slot(loc, scale)
-        noise = torch.randn(*batch_shape, num_samples, generator=generator, device=device, dtype=dtype)
+    mean, spread = _per_slot(counts, num_samples, loc.dtype, loc, scale)
+    stratified_counts = counts if stratified else None
+    noise = _block_noise(loc.shape[:-1], num_samples, generator, loc.dtype, loc.device, stratified_counts)
     return torch.addcmul(mean, spread, noise)
+
+
+def _per_slot(counts, num_samples, dtype, *values):
+    """Each ``[*batch, J]`` value of a block repeated over the block's ``counts`` slots: ``[*batch, num_samples]``
+    each, contiguous (which the elementwise ops after prefer)."""
+    batch_shape = counts.shape[:-1]
+    table = torch.stack([value.to(dtype).flatten() for value in values])
+    total = batch_shape.numel() * num_samples
+    repeated = torch.repeat_interleave(table, counts.flatten(), dim=1, output_size=total)
+    return [row.view(*batch_shape, num_samples) for row in repeated]
+
+
+def _block_noise(batch_shape, num_samples, generator, dtype, device, stratified_counts=None):
+    """Standard-normal draws ``[*batch, num_samples]`` for the slots of a block layout: independent, or, given the
+    blocks' ``stratified_counts`` ``[*batch, J]``, stratified within each block (one uniform in each of its equal
+    slices of (0, 1), through the inverse CDF)."""
+    if stratified_counts is None:
+        return torch.randn(*batch_shape, num_samples, generator=generator, device=device, dtype=dtype)
+    counts = stratified_counts
+    first, size = _per_slot(counts, num_samples, dtype, counts.cumsum(-1) - counts, counts)
+    position = torch.arange(num_samples, device=device, dtype=dtype) - first
+    jitter = torch.rand(*batch_shape, num_samples, generator=generator, device=device, dtype=dtype)
+    tiny = torch.finfo(dtype).eps
+    return torch.special.ndtri(((position + jitter) / size).clamp_(tiny, 1 - tiny))
+
+
+def _sample_blocks_for_compile(loc, scale, counts, noise):
+    """:func:`_sample_blocks` from given ``noise`` ``[*batch, M]``, written for ``torch.compile``: a slot's block
+    is found by comparing its index with the blocks' ends, one ``where`` per block, which inductor fuses into the
+    loops that read the samples (``repeat_interleave`` has a data-dependent layout that it cannot fuse)."""
+    num_samples = noise.shape[-1]
+    slot = torch.arange(num_samples, device=noise.device)
+    ends = counts.cumsum(-1).unsqueeze(-1)
+    mean, spread = loc[..., :1], scale[..., :1]
+    for block in range(1, loc.shape[-1]):
+        later = slot >= ends[..., block - 1, :]
+        mean = torch.where(later, loc[..., block : block + 1], mean)
+        spread = torch.where(later, scale[..., block : block + 1], spread)
+    return mean + spread * noise
 
 
 def em_step(
@@ -228,6 +251,43 @@ def _em_step(samples, loc, scale, weight, sample_weight, min_scale):
     deviation = (points - new_loc.unsqueeze(-1)).square_().mul_(joint)
     spread = torch.bmm(per_sample.unsqueeze(-2), deviation.transpose(-1, -2)).squeeze(-2) / safe_mass
     # A component with (numerically) no responsibility would be refit to noise: keep its parameters.
+    alive = mass > 10 * torch.finfo(mass.dtype).eps * total
+    new_loc = torch.where(alive, new_loc, loc)
+    new_scale = torch.where(alive, spread.sqrt().clamp_min(min_scale), scale)
+    new_weight = mass / total
+    return tuple(t.view(*batch_shape, num_components) for t in (new_loc, new_scale, new_weight))
+
+
+def _em_step_for_compile(samples, loc, scale, weight, min_scale):
+    """:func:`_em_step` (no sample weights) written for ``torch.compile``: every tensor is ``[B, M]`` or ``[B]``,
+    one per component (K is small), so inductor fuses the step into two passes over each row of samples instead
+    of materialising ``[B, K, M]`` buffers between matmuls; 2.5x slower than :func:`_em_step` when run eager."""
+    batch_shape, num_components, num_samples = loc.shape[:-1], loc.shape[-1], samples.shape[-1]
+    samples = samples.reshape(-1, num_samples)
+    loc, scale, weight = (t.reshape(-1, num_components) for t in (loc, scale, weight))
+    scale = scale.clamp_min(min_scale)
+    inverse_scale, log_prefactor = scale.reciprocal(), torch.log(weight) - torch.log(scale)
+    log_joint = [
+        log_prefactor[:, k : k + 1] - 0.5 * ((samples - loc[:, k : k + 1]) * inverse_scale[:, k : k + 1]).square()
+        for k in range(num_components)
+    ]
+    top = log_joint[0]
+    for term in log_joint[1:]:
+        top = torch.maximum(top, term)
+    joint = [(term - top).clamp_min(_LOG_RESPONSIBILITY_FLOOR).exp() for term in log_joint]
+    per_sample = sum(joint).reciprocal()
+    responsibility = [term * per_sample for term in joint]
+    mass = torch.stack([r.sum(-1) for r in responsibility], -1)
+    moment = torch.stack([(r * samples).sum(-1) for r in responsibility], -1)
+    total = mass.sum(-1, keepdim=True)
+    safe_mass = mass.clamp_min(torch.finfo(mass.dtype).tiny)
+    new_loc = moment / safe_mass
+    spread = (
+        torch.stack(
+            [(r * (samples - new_loc[:, k : k + 1]).square()).sum(-1) for k, r in enumerate(responsibility)], -1
+        )
+        / safe_mass
+    )
     alive = mass > 10 * torch.finfo(mass.dtype).eps * total
     new_loc = torch.where(alive, new_loc, loc)
     new_scale = torch.where(alive, spread.sqrt().clamp_min(min_scale), scale)

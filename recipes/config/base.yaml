@@ -16,11 +16,11 @@ resume: null               # a run directory to continue
 progress_bar: true
 threads: null              # torch intra-op threads; null: torch's default (one per core). Use 1 when other work shares the cores (docs/benchmarks.md)
 
-compile:                   # as TorchRL's sota-implementations; on CPU a compiled update is no faster than eager, a compiled EM step is (docs/benchmarks.md)
+compile:                   # as TorchRL's sota-implementations; on CPU a compiled update is no faster than eager, a compiled Bellman-EM is (docs/benchmarks.md)
   compile: false           # torch.compile the update (loss, backward, optimizer step, target update)
   mode: null               # torch.compile's mode: default, reduce-overhead, max-autotune, max-autotune-no-cudagraphs; null: torch's default
   cudagraphs: false        # CUDA only: capture the (compiled) update in a tensordict CudaGraphModule
-  bellman_em: true         # GMM critics: torch.compile only Bellman-EM's EM iterations (same targets up to float rounding; on CPU needs a C++ compiler)
+  bellman_em: true         # GMM critics: torch.compile only Bellman-EM, all but its draws (same targets up to float rounding; on CPU needs a C++ compiler)
 
 network:
   hidden_size: 256

@@ -206,7 +206,7 @@ class GMMCostCritic(CostCritic):
         regression: ``"parameters"`` (default) or ``"moments"``.
         reseed_dead: where a target's lightest component is dead, split its heaviest one in its place
             (:func:`~torchrl_scvar.mixture.reseed_dead_component`; ours, off by default: the paper lets them be).
-        compiled_em: Bellman-EM's EM iterations through ``torch.compile`` (the same targets up to float rounding,
+        compiled_em: Bellman-EM through ``torch.compile`` (the same targets up to float rounding,
             faster; see :func:`~torchrl_scvar.bellman_em_target`). An attribute of the same name switches it later.
     """
 

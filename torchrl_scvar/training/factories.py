@@ -127,7 +127,7 @@ def compile_update(config: Mapping, update: Callable, loss) -> Callable:
     """``update`` as the ``compile`` section asks: eager, ``torch.compile(update, mode=...)`` with ``compile``, and
     captured in a :class:`~tensordict.nn.CudaGraphModule` with ``cudagraphs`` (CUDA), as in TorchRL's
     sota-implementations. The update must return what it computed (no side effects beyond the parameters').
-    ``bellman_em`` compiles only the EM iterations of ``loss``'s GMM critic, which pays on CPU where a compiled
+    ``bellman_em`` compiles only the Bellman-EM target of ``loss``'s GMM critic, which pays on CPU where a compiled
     update does not (docs/benchmarks.md)."""
     options = config["compile"]
     if loss.constraint is not None and isinstance(loss.constraint.cost_critic, GMMCostCritic):
