@@ -261,7 +261,7 @@ def _em_step(samples, loc, scale, weight, sample_weight, min_scale):
 def _em_step_for_compile(samples, loc, scale, weight, min_scale):
     """:func:`_em_step` (no sample weights) written for ``torch.compile``: every tensor is ``[B, M]`` or ``[B]``,
     one per component (K is small), so inductor fuses the step into two passes over each row of samples instead
-    of materialising ``[B, K, M]`` buffers between matmuls; 2.5x slower than :func:`_em_step` when run eager."""
+    of materialising ``[B, K, M]`` buffers between matmuls; run eager it is slower than :func:`_em_step`."""
     batch_shape, num_components, num_samples = loc.shape[:-1], loc.shape[-1], samples.shape[-1]
     samples = samples.reshape(-1, num_samples)
     loc, scale, weight = (t.reshape(-1, num_components) for t in (loc, scale, weight))
