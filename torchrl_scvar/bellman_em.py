@@ -80,7 +80,7 @@ def bellman_em_target(
         method: sampling method, see :func:`~torchrl_scvar.mixture.sample_mixture`.
         min_scale: scale floor of EM.
         compiled_em: run Bellman-EM through ``torch.compile``, all but the random draws: the same draws and the
-            same targets up to float rounding, about 2x faster on CPU (B = 256, M = 500, K = 4: docs/benchmarks.md);
+            same targets up to float rounding, about 3x faster on CPU (B = 256, M = 500, K = 4: docs/benchmarks.md);
             the first call of each input shape compiles.
 
     Returns:
@@ -155,10 +155,9 @@ _COMPILED = {}
 
 def _compiled(function):
     """``function`` through ``torch.compile``, made at its first call (importing the compiler costs ~2 s). On CPU
-    inductor fuses the dozen elementwise passes of the sampling operator and the EM step into a few loops over the
-    rows, which halves Bellman-EM's time, and saves more inside an update, whose matmuls have pushed the buffers of
-    eager out of cache (docs/benchmarks.md). Static shapes: each input shape gets kernels of its own
-    (shape-generic ones, which torch makes after a second shape by default, were slower)."""
+    inductor fuses the dozen elementwise passes of the sampling operator and the EM step into one loop over the
+    rows, which cuts Bellman-EM's time to about a third (docs/benchmarks.md). Static shapes: each input shape gets
+    kernels of its own (shape-generic ones, which torch makes after a second shape by default, were slower)."""
     if function not in _COMPILED:
         _COMPILED[function] = torch.compile(function, dynamic=False)
     return _COMPILED[function]

@@ -138,15 +138,19 @@ def scvar(
     check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
     _check_excess_over(excess_over)
     component_cvar = gaussian_cvar(loc, scale, _component_alpha(alpha, loc))
-    kept = torch.ones_like(weight, dtype=torch.bool)
+    # Without a floor every component is kept: no mask (two ops and their gradients fewer per call).
+    dropped = None
     if weight_floor > 0:
         light = weight.detach() < weight_floor
         heaviest = weight.detach() == weight.detach().amax(-1, keepdim=True)
-        kept = ~light | (heaviest & light.all(-1, keepdim=True))
-    largest = component_cvar.masked_fill(~kept, -math.inf).amax(-1)
+        dropped = light & ~(heaviest & light.all(-1, keepdim=True))
+    kept_cvar = component_cvar if dropped is None else component_cvar.masked_fill(dropped, -math.inf)
+    largest = kept_cvar.amax(-1)
     if excess_over is None:
         return largest
-    excess = (weight * (component_cvar - excess_over).clamp_min(0)).masked_fill(~kept, 0.0)
+    excess = weight * (component_cvar - excess_over).clamp_min(0)
+    if dropped is not None:
+        excess = excess.masked_fill(dropped, 0.0)
     return largest + excess.sum(-1)
 
 
