@@ -112,3 +112,28 @@ def test_a_dead_component_gets_a_gradient_toward_its_target_weight_only_under_th
     critic.regression_loss(prediction, target).sum().backward()
     # Cross-entropy: the logits' gradient is w - w* = -0.5 at the dead component; squared error: ~ -1e-15.
     assert (logits.grad[0, 1].item() < -0.4) == revives
+
+
+def test_parameters_regression_is_the_papers_sum_of_squared_parameter_errors():
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_scvar.objectives.cost_critics import GMMCostCritic
+
+    network = TensorDictModule(torch.nn.Identity(), ["observation"], ["loc", "scale", "weight"])
+    critic = GMMCostCritic(network, num_components=2, regression="parameters")
+    prediction = TensorDict(
+        {
+            "loc": torch.tensor([[0.0, 1.0], [2.0, 3.0]]),
+            "scale": torch.tensor([[1.0, 2.0], [0.5, 0.5]]),
+            "weight": torch.tensor([[0.5, 0.5], [0.9, 0.1]]),
+        },
+        [2],
+    )
+    target = (
+        torch.tensor([[1.0, 1.0], [2.0, 1.0]]),
+        torch.tensor([[1.0, 1.0], [0.5, 1.5]]),
+        torch.tensor([[0.2, 0.8], [0.9, 0.1]]),
+    )
+    # Alg. 2 step 11: sum_k (mu_k - mu*_k)^2 + (sigma_k - sigma*_k)^2 + (w_k - w*_k)^2, per state-action pair.
+    expected = [1.0 + 1.0 + 0.09 + 0.09, 4.0 + 1.0]
+    assert critic.regression_loss(prediction, target).tolist() == pytest.approx(expected)

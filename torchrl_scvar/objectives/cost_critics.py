@@ -275,9 +275,8 @@ class GMMCostCritic(CostCritic):
     def regression_loss(self, prediction, target):
         loc, scale, weight = self.mixture(prediction)
         if self.regression == "parameters":
-            return sum((value - goal).square() for value, goal in zip((loc, scale, weight), target, strict=True)).sum(
-                -1
-            )
+            # One [*batch, 3K] difference: fewer ops and gradient nodes than three [*batch, K] ones.
+            return (torch.cat([loc, scale, weight], -1) - torch.cat(target, -1)).square().sum(-1)
         goal_loc, goal_scale, goal_weight = target
         rms = (goal_weight * (goal_scale.square() + goal_loc.square())).sum(-1).mean().sqrt().clamp_min(self.min_scale)
         # Second moment about the predicted location: at the fixed point that location is the pooled mean, and the
