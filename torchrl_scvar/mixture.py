@@ -286,8 +286,8 @@ def _em_step_for_compile(samples, loc, scale, weight, min_scale):
     mass = [r.sum(-1, keepdim=True) for r in responsibility]
     moment = [(r * samples).sum(-1, keepdim=True) for r in responsibility]
     second = [
-        (r * (samples - first * part.clamp_min(tiny).reciprocal()).square()).sum(-1, keepdim=True)
-        for r, first, part in zip(responsibility, moment, mass, strict=True)
+        (r * (samples - first_moment * component_mass.clamp_min(tiny).reciprocal()).square()).sum(-1, keepdim=True)
+        for r, first_moment, component_mass in zip(responsibility, moment, mass, strict=True)
     ]
     mass, moment, second = (torch.cat(sums, -1) for sums in (mass, moment, second))
     total = mass.sum(-1, keepdim=True)
