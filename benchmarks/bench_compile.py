@@ -1,8 +1,10 @@
-"""A compiled update against the eager one (the recipes' default, in which only a GMM critic's EM step is compiled),
-per preset: graph breaks inside the loss (``torch._dynamo.explain``), compile time (the first calls), and the
-per-update time of eager and compiled in interleaved rounds within one run (process CPU time with one intra-op
-thread, and wall time; on CUDA wall time after a synchronisation, and with ``--cudagraphs`` the compiled update
-captured in a ``CudaGraphModule``, as TorchRL's sota-implementations do).
+"""A compiled update against the eager one, per preset.
+
+Eager is the recipes' default, in which only a GMM critic's Bellman-EM target is compiled. Printed: graph breaks
+inside the loss (``torch._dynamo.explain``), compile time (the first calls), and the per-update time of eager and
+compiled in interleaved rounds within one run (process CPU time with one intra-op thread, and wall time; on CUDA
+wall time after a synchronisation, and with ``--cudagraphs`` the compiled update captured in a ``CudaGraphModule``,
+as TorchRL's sota-implementations do).
 Hopper-sized batch (256, 11-dim observations, 3-dim actions, 256x256 networks) as in bench_losses.
 
     python -m benchmarks.bench_compile [--algorithms sac sac_lag gmm_ssac] [--mode default] [--rounds 20]
