@@ -265,3 +265,26 @@ def test_estimator_module_errors():
         estimator(TensorDict({"loc": torch.zeros(2, 4)}, batch_size=[2]))
     with pytest.raises(ValueError, match="blend"):
         BellmanEMEstimator(blend=2.0)
+
+
+def test_compiled_em_inside_a_compiled_function_is_traced_into_it(monkeypatch):
+    # Inside torch.compile the target is traced into the caller's graph: the caller must not guard on the cache of
+    # compiled functions, or every eager call that fills the cache recompiles it (seen: a compiled SAC update).
+    from torchrl_scvar import bellman_em as module
+
+    monkeypatch.setattr(module, "_COMPILED", {})
+    shape = (16, 2)
+    mixture = (torch.randn(shape), torch.rand(shape) + 0.1, torch.softmax(torch.randn(shape), -1))
+    args = (*mixture, *mixture, torch.rand(16), torch.zeros(16, dtype=torch.bool))
+    graphs = []
+
+    def counting_backend(graph, example_inputs):
+        graphs.append(graph)
+        return graph.forward
+
+    caller = torch.compile(lambda: bellman_em_target(*args, num_samples=50, compiled_em=True), backend=counting_backend)
+    caller()
+    compiled_at_first_call = len(graphs)
+    bellman_em_target(*args, num_samples=50, compiled_em=True)  # eager: fills the cache
+    caller()
+    assert len(graphs) == compiled_at_first_call

@@ -158,6 +158,10 @@ def _compiled(function):
     inductor fuses the dozen elementwise passes of the sampling operator and the EM step into one loop over the
     rows, which cuts Bellman-EM's time to about a third (docs/benchmarks.md). Static shapes: each input shape gets
     kernels of its own (shape-generic ones, which torch makes after a second shape by default, were slower)."""
+    if torch.compiler.is_compiling():
+        # Inside a compiled update the function is traced into its graph. Looking up the cache there would make
+        # the update's guards depend on it: the update recompiled whenever an eager call filled it.
+        return function
     if function not in _COMPILED:
         _COMPILED[function] = torch.compile(function, dynamic=False)
     return _COMPILED[function]
