@@ -96,12 +96,14 @@ def make_bench_loss(
     hidden=(256, 256),
     **loss_kwargs,
 ):
-    """A preset's SAC-family loss, Hopper-sized by default (11-dim observations, 3-dim actions, 256x256)."""
+    """A preset's SAC-family loss, Hopper-sized by default (11-dim observations, 3-dim actions, 256x256), with
+    HopperVelocity's d and cost-return range."""
     from torchrl.data import Bounded
 
     from torchrl_scvar.modules import make_actor, make_qvalue
-    from torchrl_scvar.objectives import ALGORITHMS, ConstraintOptions, make_safe_sac_loss
+    from torchrl_scvar.objectives import ALGORITHMS, ConstraintOptions, make_safe_sac_loss, task_constraint
 
+    task = task_constraint("HopperVelocity")
     spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
     actor = make_actor(observation_dim, spec, hidden, risk_level_head=ALGORITHMS[algorithm].adaptive_risk_level)
     return make_safe_sac_loss(
@@ -110,8 +112,8 @@ def make_bench_loss(
         make_qvalue(observation_dim, action_dim, hidden),
         observation_dim=observation_dim,
         action_dim=action_dim,
-        threshold=2.5,
-        options=ConstraintOptions(hidden=hidden, **loss_kwargs),
+        threshold=task.threshold,
+        options=ConstraintOptions(hidden=hidden, **{"loc_range": task.loc_range, **loss_kwargs}),
     ).to(device)
 
 
@@ -135,7 +137,9 @@ def make_sac_update(
 
     from torchrl_scvar.training.factories import compile_update
 
-    loss = make_bench_loss(algorithm, device, observation_dim, action_dim, hidden, **loss_kwargs)
+    loss = make_bench_loss(
+        algorithm, device, observation_dim, action_dim, hidden, compiled_em=compiled_em, **loss_kwargs
+    )
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4, capturable=cudagraphs)
     updater = SoftUpdate(loss, tau=0.005)
     batch = random_transitions(batch_size, observation_dim, action_dim, device)
@@ -149,4 +153,4 @@ def make_sac_update(
         return out.detach()
 
     options = {"compile": compile_mode is not None, "mode": compile_mode, "cudagraphs": cudagraphs}
-    return compile_update({"compile": {**options, "bellman_em": compiled_em}}, update, loss)
+    return compile_update({"compile": options}, update)

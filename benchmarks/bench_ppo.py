@@ -17,7 +17,7 @@ from torchrl.objectives import SoftUpdate
 
 from benchmarks._timing import describe_machine, paired_ratios, random_transitions
 from torchrl_scvar.modules import make_actor, make_value
-from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss
+from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss, task_constraint
 from torchrl_scvar.utils import configure_cpu_allocator
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3
@@ -31,6 +31,7 @@ def make_ppo_case(
     recipes' ``compile`` section as they run it."""
     from torchrl_scvar.training.factories import compile_update
 
+    task = task_constraint("HopperVelocity")
     spec = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
     actor = make_actor(OBSERVATION_DIM, spec, return_log_prob=True)
     loss = make_safe_ppo_loss(
@@ -38,8 +39,8 @@ def make_ppo_case(
         actor,
         make_value(OBSERVATION_DIM),
         observation_dim=OBSERVATION_DIM,
-        threshold=2.5,
-        options=ConstraintOptions(**kwargs),
+        threshold=task.threshold,
+        options=ConstraintOptions(compiled_em=compiled_em, loc_range=task.loc_range, **kwargs),
     ).to(device)
     optimizer = torch.optim.Adam(loss.parameters(), lr=3e-4)
     updater = SoftUpdate(loss, tau=0.05) if loss.constraint is not None else None
@@ -63,7 +64,7 @@ def make_ppo_case(
             updater.step()
 
     eager = {"compile": False, "mode": None, "cudagraphs": False}
-    return compile_update({"compile": {**eager, "bellman_em": compiled_em}}, update, loss), advantages
+    return compile_update({"compile": eager}, update), advantages
 
 
 def main() -> None:

@@ -8,14 +8,22 @@ run cell by cell, each resumable from its checkpoint, with the small results of 
     python -m benchmarks.paper_runs run --ray auto               # one cell per Ray task on a cluster
     python -m benchmarks.paper_runs report                       # docs/results.md and its figures from results/
 
-Checkpoints live in the ignored run directory (``runs/paper/<cell>``); a stopped or killed cell resumes there. A
-finished cell's outputs (its configuration, the eval and training-cost CSVs, a summary JSON) are copied to
-``results/paper/<cell>/`` in the layout of a run directory, so the plots read them like runs; commit them.
+Checkpoints live in the ignored run directory (``runs/paper/<cell>``); a stopped or killed cell resumes there, and
+its output goes to ``output.log`` there. A finished cell's outputs (its configuration, the eval and training-cost
+CSVs, a summary JSON) are copied to ``results/paper/<cell>/`` in the layout of a run directory, so the plots read
+them like runs; commit them.
+
+On Ray (``--ray ADDRESS``, ``docs/training.md``): every node needs this repository and its virtual environment at
+the driver's absolute paths, and ``--runs`` on a file system the nodes share (else a cell resumes only on the node
+that checkpointed it). Each task runs one cell with one CPU; ``--stop-after`` stops the running cells at their next
+safe point and starts no new one; results are written as each cell finishes; a task whose worker dies loses what
+the cell did since its last checkpoint, and running the grid again resumes it.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import fnmatch
 import json
 import os
@@ -30,6 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchrl_scvar.training.plot import run_label
+from torchrl_scvar.training.run import STATUS_FILE
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "results" / "paper"
@@ -152,10 +161,19 @@ def wall_time(run_dir: Path) -> tuple[float, bool]:
     return sum(seconds for _, seconds in processes), bool(processes) and processes[0][0] == 1
 
 
+def run_complete(run_dir: Path, frames: int) -> bool:
+    """Whether the run's last process ended it complete: its ``frames`` collected and every update of them taken
+    (``status.json``, :class:`~torchrl_scvar.training.Run`)."""
+    status = run_dir / STATUS_FILE
+    if not status.is_file():
+        return False
+    state = json.loads(status.read_text())
+    return state["frames"] >= frames and not state["interrupted"]
+
+
 def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
-    """Copy a finished run's small outputs to ``results/<cell>``; None if the run has not reached its budget."""
-    updates = _read_csv(run_dir / CSV_LOGS / "train/updates.csv")
-    if not updates or updates[-1][0] < cell.frames:
+    """Copy a finished run's small outputs to ``results/<cell>``; None if the run is not complete."""
+    if not run_complete(run_dir, cell.frames):
         return None
     out = results / cell.name
     for name in KEPT_LOGS:
@@ -221,6 +239,34 @@ def _git_commit() -> str | None:
         return None
 
 
+def start_cell(cell: Cell, runs: Path) -> tuple[subprocess.Popen, bool]:
+    """``(process, fresh)``: the cell's recipe started (or resumed) as a child process, its output appended to
+    ``output.log`` in its run directory; the child gets SIGTERM if this process dies (a killed Ray worker), so it
+    checkpoints at its next safe point instead of running on unseen."""
+    run_dir = run_dir_of(cell, runs)
+    fresh = not (run_dir / "config.yaml").is_file()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / "output.log", "a") as log:
+        process = subprocess.Popen(
+            command(cell, runs), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_terminate_with_parent
+        )
+    return process, fresh
+
+
+def _terminate_with_parent() -> None:
+    if sys.platform.startswith("linux"):
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def end_cell(cell: Cell, runs: Path, results: Path, seconds: float, fresh: bool, returncode: int) -> Path | None:
+    """Log the process's wall time, collect the cell's results if it is complete, and say so."""
+    record_wall_time(run_dir_of(cell, runs), fresh, seconds)
+    out = collect_results(cell, run_dir_of(cell, runs), results)
+    print(f"{'finished' if out else 'stopped'} {cell.name} (exit {returncode})", flush=True)
+    return out
+
+
 def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_after: float | None) -> None:
     """Run the cells ``parallel`` at a time as local processes (one intra-op thread each); after ``stop_after``
     minutes every running cell gets SIGTERM (it checkpoints at its next safe point and resumes next time) and no
@@ -231,10 +277,8 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
     while queue or running:
         while queue and len(running) < parallel and (deadline is None or time.monotonic() < deadline):
             cell = queue.pop(0)
-            fresh = not (run_dir_of(cell, runs) / "config.yaml").is_file()
-            log = open(runs / f"{cell.name}.log", "a")  # noqa: SIM115 - closed when the process ends
-            process = subprocess.Popen(command(cell, runs), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-            running[cell] = (process, log, time.monotonic(), fresh)
+            process, fresh = start_cell(cell, runs)
+            running[cell] = (process, time.monotonic(), fresh)
             print(f"started {cell.name}", flush=True)
         if deadline is not None and time.monotonic() >= deadline:
             # Once per cell: a second SIGTERM means "stop now", which would skip the safe point's checkpoint.
@@ -243,15 +287,11 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
                     process.send_signal(signal.SIGTERM)
                     signalled.add(cell)
             queue.clear()
-        for cell, (process, log, started, fresh) in list(running.items()):
+        for cell, (process, started, fresh) in list(running.items()):
             if process.poll() is None:
                 continue
-            log.close()
             del running[cell]
-            record_wall_time(run_dir_of(cell, runs), fresh, time.monotonic() - started)
-            out = collect_results(cell, run_dir_of(cell, runs), results)
-            print(f"{'finished' if out else 'stopped'} {cell.name} (exit {process.returncode})", flush=True)
-            if out:
+            if end_cell(cell, runs, results, time.monotonic() - started, fresh, process.returncode):
                 print(_against_committed(cell, run_dir_of(cell, runs), results), flush=True)
         time.sleep(1)
 
@@ -275,27 +315,47 @@ def _against_committed(cell: Cell, run_dir: Path, results: Path) -> str:
     return text + f"\n  its curves: {plot_curves([results / cell.name], run_dir)}"
 
 
-def run_on_ray(cells: list[Cell], runs: Path, results: Path, address: str) -> None:
-    """One cell per Ray task (each with one CPU); a task runs the cell in its node's copy of this repository and
-    returns the cell's small outputs, written here."""
+def run_cell_until(cell: Cell, runs: Path, deadline: float | None) -> dict[str, str]:
+    """A Ray task's work: run (or resume) one cell, SIGTERM it at ``deadline`` (``time.time()``; not started at
+    all past it), and return its small outputs (relative path -> text), empty unless it is complete."""
+    import tempfile
+
+    if deadline is not None and time.time() >= deadline:
+        return {}
+    started = time.monotonic()
+    process, fresh = start_cell(cell, runs)
+    signalled = False
+    while process.poll() is None:
+        if deadline is not None and time.time() >= deadline and not signalled:
+            process.send_signal(signal.SIGTERM)  # once: a second would skip the safe point's checkpoint
+            signalled = True
+        time.sleep(1)
+    with tempfile.TemporaryDirectory() as scratch:
+        out = end_cell(cell, runs, Path(scratch), time.monotonic() - started, fresh, process.returncode)
+        return {} if out is None else {str(p.relative_to(out)): p.read_text() for p in out.rglob("*") if p.is_file()}
+
+
+def run_on_ray(
+    cells: list[Cell], runs: Path, results: Path, address: str | None, stop_after: float | None = None
+) -> None:
+    """One cell per Ray task (one CPU each, no retry: running the grid again resumes what a dead worker left),
+    results written here as each cell finishes. ``address``: a cluster's (``"auto"``), or None for a local
+    ``ray.init`` (unless Ray is initialised already)."""
     import ray
 
-    ray.init(address=address, log_to_driver=False)
-
-    @ray.remote(num_cpus=1)
-    def run_cell(cell: Cell) -> dict[str, str]:
-        import tempfile
-
-        started, fresh = time.monotonic(), not (run_dir_of(cell, runs) / "config.yaml").is_file()
-        subprocess.run(command(cell, runs), cwd=ROOT, check=False, capture_output=True)
-        record_wall_time(run_dir_of(cell, runs), fresh, time.monotonic() - started)
-        with tempfile.TemporaryDirectory() as scratch:
-            out = collect_results(cell, run_dir_of(cell, runs), Path(scratch))
-            return (
-                {} if out is None else {str(p.relative_to(out)): p.read_text() for p in out.rglob("*") if p.is_file()}
-            )
-
-    for cell, files in zip(cells, ray.get([run_cell.remote(cell) for cell in cells]), strict=True):
+    if not ray.is_initialized():
+        ray.init(address=address, log_to_driver=False)
+    deadline = None if stop_after is None else time.time() + 60 * stop_after
+    task = ray.remote(num_cpus=1, max_retries=0)(run_cell_until)
+    pending = {task.remote(cell, runs, deadline): cell for cell in cells}
+    while pending:
+        (done,), _ = ray.wait(list(pending), num_returns=1)
+        cell = pending.pop(done)
+        try:
+            files = ray.get(done)
+        except ray.exceptions.RayError as error:
+            print(f"lost {cell.name}: {type(error).__name__}; running the grid again resumes it", flush=True)
+            continue
         for relative, text in files.items():
             (results / cell.name / relative).parent.mkdir(parents=True, exist_ok=True)
             (results / cell.name / relative).write_text(text)
@@ -523,7 +583,9 @@ def main(argv=None) -> None:
     parser.add_argument("--cells", nargs="*", default=[], help="glob patterns of cell names (default: all)")
     parser.add_argument("--parallel", type=int, default=1, help="local processes at once (one thread each)")
     parser.add_argument("--stop-after", type=float, default=None, help="minutes; then running cells checkpoint")
-    parser.add_argument("--ray", default=None, help="a Ray cluster address ('auto'): one cell per task")
+    parser.add_argument(
+        "--ray", default=None, help="a Ray cluster address ('auto', or 'local' for a local ray.init): one cell per task"
+    )
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
     parser.add_argument("--results", type=Path, default=COMMITTED)
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results.md")
@@ -540,7 +602,7 @@ def main(argv=None) -> None:
                 "summary.json); `--results DIR` runs them again into DIR, beside the committed results"
             )
         elif args.ray:
-            run_on_ray(pending, args.runs, args.results, args.ray)
+            run_on_ray(pending, args.runs, args.results, None if args.ray == "local" else args.ray, args.stop_after)
         else:
             run_local(pending, args.runs, args.results, args.parallel, args.stop_after)
     else:

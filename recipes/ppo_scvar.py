@@ -47,7 +47,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
             target_updater.step()
         return out.detach()
 
-    update = compile_update(config, update, loss)
+    update = compile_update(config, update)
 
     collector = make_collector(config, actor, total_frames=run.frames_left)
     for data in run.batches(collector):
@@ -56,6 +56,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
         out = None
         for indices in (minibatch for epoch in epochs for minibatch in epoch.split(config.optim.minibatch_size)):
             if run.stop_requested:
+                run.drop_batch()  # its epochs were cut short: its frames are collected again when the run resumes
                 break
             out = update(data[indices])
             run.updates += 1

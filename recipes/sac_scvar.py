@@ -48,7 +48,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
         target_updater.step()
         return out.detach()
 
-    update = compile_update(config, update, loss)
+    update = compile_update(config, update)
 
     warmup = config.collector.init_random_frames
     collector = make_collector(
@@ -56,14 +56,14 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
     )
     for data in run.batches(collector):
         replay_buffer.extend(data.reshape(-1))
+        # As TorchRL's SAC: updates from the batch that reaches init_random_frames on, utd_ratio per new frame.
+        new = run.batch_frames
+        earned = max(1, round(config.optim.utd_ratio * new)) if new and run.frames >= warmup else 0
         out = batch = None
-        if run.frames > warmup:
-            for _ in range(max(1, round(config.optim.utd_ratio * data.numel()))):
-                if run.stop_requested:
-                    break
-                batch = replay_buffer.sample().to(run.device)
-                out = update(batch)
-                run.updates += 1
+        for _ in run.updates_due(earned):
+            batch = replay_buffer.sample().to(run.device)
+            out = update(batch)
+        if batch is not None:
             collector.update_policy_weights_()
         run.log_batch(data, out, None if batch is None else loss.diagnostics(batch))
         run.evaluate_if_due(actor)

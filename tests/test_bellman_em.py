@@ -2,6 +2,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+import torchrl_scvar.bellman_em as bellman_em_module
 from torchrl_scvar import (
     BellmanEMEstimator,
     bellman_em_target,
@@ -200,22 +201,49 @@ def test_components_started_far_from_the_data_die_and_only_one_fits():
 
 @pytest.mark.parametrize("method", SAMPLING_METHODS)
 @pytest.mark.parametrize("num_components", [1, 4])
-def test_compiled_bellman_em_gives_the_eager_targets(method, num_components):
-    # The compiled path has its own sampling and EM code (written for inductor's fusion): same draws, same targets.
-    # A component far from every sample (no responsibility) keeps its parameters in both.
+def test_compiled_bellman_em_gives_the_eager_targets(method, num_components, monkeypatch):
+    # The compiled path has its own sampling and EM code (written for inductor's fusion): same draws, same targets
+    # up to float32 rounding. How much rounding is allowed follows from the computation, not from one CPU: both
+    # float32 results are compared with the float64 EM of the samples the eager path drew, and the compiled one may
+    # be off by at most 4x the eager one's worst error (over the eager sums in two reduction orders, as another
+    # CPU's vector width would change them), plus 4 ulps of the largest value. Locations and scales are compared
+    # where the component is alive with a margin (weight > 1000 eps): near EM's float32 alive rule (mass share
+    # > 10 eps) one ulp decides whether a component is refit or kept, so there only the weights are compared.
     shape = (64, num_components)
     mixture = (torch.randn(shape) + 2, torch.rand(shape) + 0.05, torch.softmax(3 * torch.randn(shape), -1))
     mixture[0][:8, -1] = 1e3
     next_mixture = (torch.randn(shape) + 2, torch.rand(shape) + 0.05, torch.softmax(3 * torch.randn(shape), -1))
     args = (*mixture, *next_mixture, torch.rand(64), torch.rand(64) < 0.2)
-    targets = [
+    fitted = []
+    eager_fit = bellman_em_module._fit
+    monkeypatch.setattr(bellman_em_module, "_fit", lambda *fit_args: fitted.append(fit_args) or eager_fit(*fit_args))
+    eager, compiled = (
         bellman_em_target(
             *args, em_iters=2, method=method, generator=torch.Generator().manual_seed(1), compiled_em=compiled
         )
         for compiled in (False, True)
-    ]
-    for eager, compiled in zip(*targets, strict=True):
-        torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+    )
+    if bellman_em_module._COMPILE_FAILURE:
+        pytest.skip(f"torch cannot compile here: {bellman_em_module._COMPILE_FAILURE[0]}")
+    (samples, *start, em_iters, min_scale), *_ = fitted
+    exact = eager_fit(samples.double(), *(t.double() for t in start), em_iters, min_scale)
+    reversed_order = eager_fit(samples.flip(-1), *start, em_iters, min_scale)
+    eps = torch.finfo(torch.float32).eps
+    alive = exact[2] > 1000 * eps
+    for name, *values in zip(("loc", "scale", "weight"), eager, reversed_order, compiled, exact, strict=True):
+        eager_value, reversed_value, compiled_value, exact_value = values
+        compared = alive if name != "weight" else torch.ones_like(alive)
+
+        def error(value, compared=compared, exact_value=exact_value):
+            return (value.double() - exact_value)[compared].abs().max().item()
+
+        allowed = 4 * max(error(eager_value), error(reversed_value)) + 4 * eps * exact_value[compared].abs().max()
+        assert error(compiled_value) <= allowed, f"{name}: compiled error {error(compiled_value):.3g} > {allowed:.3g}"
+    # Far below the alive rule (mass share < eps, 10x under it) a component keeps its start in both paths.
+    dead = (exact[2] < eps) & (eager[0] == mixture[0])
+    assert dead.any() or num_components == 1
+    for value, start in zip(compiled[:2], (mixture[0], mixture[1].clamp_min(min_scale)), strict=True):
+        assert torch.equal(value[dead], start[dead])
 
 
 def test_estimator_module_reads_and_writes_renamed_keys_like_the_function():

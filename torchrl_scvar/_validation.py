@@ -66,6 +66,14 @@ def check_probability(value: float | Tensor, name: str, *, low_open: bool = True
         raise ValueError(f"{name} must lie in {interval}; got {value}.")
 
 
+def check_nonnegative_number(value, name: str) -> float:
+    """``value`` as a float (numpy scalars and 0-d tensors' ``.item()`` included), or a ``ValueError`` naming
+    ``name`` unless it is a real number >= 0."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not value >= 0:
+        raise ValueError(f"{name} must be a number >= 0; got {value!r}.")
+    return float(value)
+
+
 def check_mixture(loc: Tensor, scale: Tensor, weight: Tensor | None = None, *, prefix: str = "") -> None:
     """Raise unless (loc, scale, weight) describe a batch of mixtures: same shape ``[*batch, K]``, K >= 1,
     finite locations, finite non-negative scales and non-negative weights summing to 1."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -29,7 +31,7 @@ from torchrl_scvar.mixture import (
     component_counts,
 )
 
-__all__ = ["BellmanEMEstimator", "bellman_em_target", "blend_sizes"]
+__all__ = ["BellmanEMEstimator", "bellman_em_target", "blend_sizes", "compiled_em_problem"]
 
 
 def blend_sizes(num_samples: int, blend: float) -> tuple[int, int]:
@@ -81,7 +83,8 @@ def bellman_em_target(
         min_scale: scale floor of EM.
         compiled_em: run Bellman-EM through ``torch.compile``, all but the random draws: the same draws and the
             same targets up to float rounding, about 3x faster on CPU (B = 256, M = 500, K = 4: docs/benchmarks.md);
-            the first call of each input shape compiles.
+            the first call of each input shape compiles. Where torch cannot compile it (no C++ compiler, an
+            unsupported CPU), the first failure warns once and every later call runs the same code eagerly.
 
     Returns:
         ``(loc, scale, weight)`` of the target mixtures, ``[*batch, K]`` each.
@@ -106,8 +109,9 @@ def bellman_em_target(
         current = _sample_mixture(loc, scale, weight, num_current, generator, method)
         bootstrap = _sample_mixture(next_loc, next_scale, next_weight, num_bellman, generator, method)
         samples = torch.cat([current, torch.addcmul(cost, bootstrap, live, value=gamma)], dim=-1)
-        fit = _compiled(_fit_for_compile) if compiled_em else _fit
-        return fit(samples, loc, scale, weight, em_iters, min_scale)
+        if compiled_em:
+            return _run_compiled(_fit_for_compile, samples, loc, scale, weight, em_iters, min_scale)
+        return _fit(samples, loc, scale, weight, em_iters, min_scale)
     blocks = (loc, scale, weight, next_loc, next_scale, next_weight, cost, live, gamma, num_current, num_bellman)
     if not compiled_em:
         samples = _sample_blocks(*_bellman_blocks(*blocks), num_samples, generator, stratified=method == "stratified")
@@ -116,7 +120,7 @@ def bellman_em_target(
     # blocks, the slots and the EM iterations fuse into a few loops over the rows.
     stratified_counts = _bellman_blocks(*blocks)[2] if method == "stratified" else None
     noise = _block_noise(batch_shape, num_samples, generator, loc.dtype, loc.device, stratified_counts)
-    return _compiled(_bellman_fit_for_compile)(*blocks, noise, em_iters, min_scale)
+    return _run_compiled(_bellman_fit_for_compile, *blocks, noise, em_iters, min_scale)
 
 
 def _bellman_blocks(loc, scale, weight, next_loc, next_scale, next_weight, cost, live, gamma, num_current, num_bellman):
@@ -151,6 +155,43 @@ def _bellman_fit_for_compile(*blocks_noise_iters_floor):
 
 
 _COMPILED = {}
+_COMPILE_FAILURE: list[str] = []
+
+
+def _run_compiled(function, *args):
+    """``function(*args)`` compiled (:func:`_compiled`), or eagerly once compiling has failed in this process (a
+    warning says why, once): the same code, so the same targets up to float rounding."""
+    if torch.compiler.is_compiling():
+        # Inside a compiled update the function is traced into its graph. Looking up the cache of compiled functions
+        # there would make the update's guards depend on it: the update recompiled whenever an eager call filled it.
+        return function(*args)
+    if not _COMPILE_FAILURE:
+        try:
+            return _compiled(function)(*args)
+        except Exception as error:  # inductor's failures (C++ compiler, codegen) have no common public type
+            _COMPILE_FAILURE.append(str(error).strip().splitlines()[0])
+            warnings.warn(
+                f"compiled Bellman-EM is not available here ({_COMPILE_FAILURE[0]}); it runs eagerly from now on "
+                "(the same targets, ~3x slower on CPU). Pass compiled_em=False to silence this.",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    return function(*args)
+
+
+@functools.cache
+def compiled_em_problem(device_type: str = "cpu") -> str | None:
+    """Why ``compiled_em`` cannot work on ``device_type`` here (on CPU, torch.compile needs a C++ compiler), or
+    None. Where it is None the GMM critics compile Bellman-EM by default."""
+    if device_type != "cpu":
+        return None
+    from torch._inductor.cpp_builder import get_cpp_compiler
+
+    try:
+        get_cpp_compiler()
+    except Exception as error:  # inductor raises its own exception types, which vary between torch versions
+        return f"torch.compile needs a C++ compiler for CPU kernels ({error})"
+    return None
 
 
 def _compiled(function):
@@ -158,10 +199,6 @@ def _compiled(function):
     inductor fuses the dozen elementwise passes of the sampling operator and the EM step into one loop over the
     rows, which cuts Bellman-EM's time to about a third (docs/benchmarks.md). Static shapes: each input shape gets
     kernels of its own (shape-generic ones, which torch makes after a second shape by default, were slower)."""
-    if torch.compiler.is_compiling():
-        # Inside a compiled update the function is traced into its graph. Looking up the cache there would make
-        # the update's guards depend on it: the update recompiled whenever an eager call filled it.
-        return function
     if function not in _COMPILED:
         _COMPILED[function] = torch.compile(function, dynamic=False)
     return _COMPILED[function]

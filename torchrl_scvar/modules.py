@@ -197,7 +197,7 @@ def make_cost_critic(
     hidden: Sequence[int] = (256, 256),
     *,
     num_components: int = 4,
-    loc_range: tuple[float, float] = (0.0, 1.0),
+    loc_range: tuple[float, float] | None = None,
     min_scale: float = DEFAULT_MIN_SCALE,
     nonnegative_loc: bool = False,
     positive_map: str = "softplus",
@@ -211,6 +211,8 @@ def make_cost_critic(
 
     ``in_features`` is the size of the concatenated inputs (observation + action for (s, a) critics, the
     observation for PPO's state critics). An ensemble (CAL) is one ``"scalar"`` network replicated by the loss.
+    ``loc_range`` (``"gmm"`` only, required there): the range of the task's discounted cost returns, over which the
+    head spreads its initial locations (:func:`~torchrl_scvar.objectives.task_constraint`).
     ``nonnegative_loc``: the GMM head's locations >= 0; ``positive_map``: how its scales (and those locations) are
     kept positive (:class:`GMMHead`).
     """
@@ -221,6 +223,11 @@ def make_cost_critic(
     if kind == "gaussian":
         return TensorDictModule(
             StackedCritic(in_features, hidden), in_keys=in_keys, out_keys=["cost_value", "cost_variance"]
+        )
+    if loc_range is None:
+        raise ValueError(
+            "a 'gmm' cost critic needs loc_range, the range of the task's discounted cost returns "
+            "(torchrl_scvar.objectives.task_constraint(env, gamma).loc_range for a known env)."
         )
     head = GMMHead(
         hidden[-1] if hidden else in_features,

@@ -20,7 +20,7 @@ compile:                   # as TorchRL's sota-implementations; on CPU a compile
   compile: false           # torch.compile the update (loss, backward, optimizer step, target update)
   mode: null               # torch.compile's mode: default, reduce-overhead, max-autotune, max-autotune-no-cudagraphs; null: torch's default
   cudagraphs: false        # CUDA only: capture the (compiled) update in a tensordict CudaGraphModule
-  bellman_em: true         # GMM critics: torch.compile only Bellman-EM, all but its draws (same targets up to float rounding; on CPU needs a C++ compiler)
+  bellman_em: null         # GMM critics: torch.compile only Bellman-EM, all but its draws (same targets up to float rounding); null: on where torch can compile it (on CPU a C++ compiler), else eager
 
 network:
   hidden_size: 256

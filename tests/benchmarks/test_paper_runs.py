@@ -14,8 +14,13 @@ TOY_OPTIONS = tuple(o for o in TOY["sac_scvar"] if not o.startswith(("env=", "co
 
 
 def toy_grid():
+    # A cell's options go to the recipe's command line, which refuses those its preset does not read.
+    scalar_options = tuple(o for o in TOY_OPTIONS if not o.startswith("loss.num_samples="))
     return paper_runs.Grid(
-        tuple(paper_runs.Cell("RiskToy", algorithm, 0, 256, TOY_OPTIONS) for algorithm in ("sac_lag", "gmm_ssac"))
+        (
+            paper_runs.Cell("RiskToy", "sac_lag", 0, 256, scalar_options),
+            paper_runs.Cell("RiskToy", "gmm_ssac", 0, 256, TOY_OPTIONS),
+        )
     )
 
 
@@ -112,3 +117,70 @@ def test_a_run_of_done_cells_says_so_and_how_to_run_them_again(tmp_path, capsys)
     paths = ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
     paper_runs.main(["run", "--cells", cell.name, *paths])
     assert "nothing to run" in capsys.readouterr().out and not (tmp_path / "runs").exists()
+
+
+def test_a_cell_stopped_during_its_last_updates_is_not_collected_as_finished(tmp_path):
+    cell = toy_grid().cells[0]
+    run_dir = tmp_path / "runs" / cell.name
+    run_dir.mkdir(parents=True)
+    (run_dir / "status.json").write_text(json.dumps({"frames": 256, "updates": 56, "interrupted": 1.0}))
+    logged = run_dir / paper_runs.CSV_LOGS / "train" / "updates.csv"  # every frame logged, 8 updates short
+    logged.parent.mkdir(parents=True)
+    logged.write_text("64,16\n128,32\n192,48\n256,56\n")
+    assert paper_runs.collect_results(cell, run_dir, tmp_path / "results") is None
+
+
+def _recipe_pids(run_dir: Path) -> list[int]:
+    """The processes whose command line names ``run_dir`` (the cell's recipe)."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and str(run_dir) in (proc / "cmdline").read_bytes().decode(errors="replace"):
+                pids.append(int(proc.name))
+        except OSError:
+            continue
+    return pids
+
+
+@pytest.mark.slow
+def test_the_grid_on_a_local_ray_cluster_keeps_output_stops_in_time_and_survives_a_killed_worker(tmp_path, capsys):
+    import os
+    import signal
+    import threading
+    import time
+
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)  # two workers, one CPU per cell
+    try:
+        runs, results = tmp_path / "runs", tmp_path / "results"
+        sac_lag, gmm = toy_grid().cells
+        # --stop-after honoured: a deadline already past starts nothing.
+        paper_runs.run_on_ray([sac_lag], runs, results, None, stop_after=0.0)
+        assert "stopped RiskToy-sac_lag-s0-0k" in capsys.readouterr().out and not (runs / sac_lag.name).exists()
+        # A worker killed in the middle of a cell: the cell's recipe gets SIGTERM and checkpoints at a safe point.
+        driver = threading.Thread(target=paper_runs.run_on_ray, args=([gmm], runs, results, None))
+        driver.start()
+        run_dir = runs / gmm.name
+        deadline = time.monotonic() + 120
+        while not (run_dir / "checkpoints" / "latest").is_file() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        (recipe,) = _recipe_pids(run_dir)
+        worker = int(Path(f"/proc/{recipe}/stat").read_text().rsplit(")", 1)[1].split()[1])
+        os.kill(worker, signal.SIGKILL)
+        driver.join(timeout=120)
+        while _recipe_pids(run_dir) and time.monotonic() < deadline + 60:
+            time.sleep(0.2)
+        assert f"lost {gmm.name}" in capsys.readouterr().out and not (results / gmm.name).exists()
+        assert "resuming" not in (run_dir / "output.log").read_text()
+        # Running the grid again finishes both cells, each result written as its cell ends.
+        paper_runs.run_on_ray([sac_lag, gmm], runs, results, None)
+        out = capsys.readouterr().out
+        assert f"finished {sac_lag.name}" in out and f"finished {gmm.name}" in out
+        summary = json.loads((results / gmm.name / "summary.json").read_text())
+        assert summary["frames"] == 256
+        assert "resuming" in (run_dir / "output.log").read_text()  # its output kept, both processes'
+        from torchrl_scvar.training.plot import read_scalar
+
+        assert read_scalar(results / gmm.name, "eval/episode_cost")[0].tolist() == [128.0, 256.0]
+    finally:
+        ray.shutdown()

@@ -50,7 +50,8 @@ def make_loss(algorithm, hidden=(16, 16), threshold=1.0, seed=0, **kwargs):
     from torchrl_scvar.objectives import ALGORITHMS
 
     actor, qvalue = make_networks(hidden, ALGORITHMS[algorithm].adaptive_risk_level, seed)
-    options, rest = split_options({"num_samples": 64, "hidden": hidden, **kwargs})
+    # The batches cost up to 1 per step (make_batch): discounted returns in (0, 100) at gamma 0.99.
+    options, rest = split_options({"num_samples": 64, "hidden": hidden, "loc_range": (0.0, 100.0), **kwargs})
     return make_safe_sac_loss(
         algorithm,
         actor,

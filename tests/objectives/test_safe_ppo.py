@@ -155,17 +155,22 @@ def test_bad_input_is_rejected():
             actor,
             make_value(16, (8,)),
             observation_dim=16,
+            threshold=0.95,
             dual_signal="final",
-            options=ConstraintOptions(hidden=(8,)),
+            options=ConstraintOptions(hidden=(8,), loc_range=(0.0, 1.3)),
         )
     with pytest.raises(ValueError, match="needs the episodic cost_limit"):
         SafePPOLoss(actor, make_value(16, (8,)), dual_signal="episode_cost")
-    with pytest.raises(ValueError, match="unknown PPO algorithm 'gmm_ssac'"):
+    with pytest.raises(
+        ValueError, match="'gmm_ssac' is not a preset of make_safe_ppo_loss: build it with make_safe_sac"
+    ):
         make_safe_ppo_loss("gmm_ssac", actor, make_value(16, (8,)), observation_dim=16)
     from torchrl_scvar import SCVaR
     from torchrl_scvar.objectives import CostConstraint, GMMCostCritic
 
-    over_actions = CostConstraint(GMMCostCritic(make_cost_critic("gmm", 17, (8,))), SCVaR(0.5), 1.0)
+    over_actions = CostConstraint(
+        GMMCostCritic(make_cost_critic("gmm", 17, (8,), loc_range=(0.0, 1.3))), SCVaR(0.5), 1.0
+    )
     with pytest.raises(ValueError, match="over states"):
         SafePPOLoss(actor, make_value(16, (8,)), over_actions)
     loss = make_loss("gmm_sppo")

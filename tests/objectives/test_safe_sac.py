@@ -232,14 +232,15 @@ def test_bad_input_is_rejected_at_construction():
     actor, qvalue = make_networks()
     from torchrl_scvar.objectives import ConstraintOptions, make_safe_sac_loss
 
-    common = dict(observation_dim=OBSERVATION_DIM, action_dim=ACTION_DIM, options=ConstraintOptions(hidden=(8,)))
+    options = ConstraintOptions(hidden=(8,), loc_range=(0.0, 100.0))
+    common = dict(observation_dim=OBSERVATION_DIM, action_dim=ACTION_DIM, options=options)
     with pytest.raises(ValueError, match="alpha"):
         ConstraintOptions(hidden=(8,), alpha=1.5)
     with pytest.raises(ValueError, match="num_components"):
         ConstraintOptions(hidden=(8,), num_components=0)
     with pytest.raises(ValueError, match="threshold"):
         make_safe_sac_loss("gmm_ssac", actor, qvalue, threshold=-1.0, **common)
-    with pytest.raises(ValueError, match="unknown algorithm 'gmm'"):
+    with pytest.raises(ValueError, match="unknown algorithm 'gmm' for make_safe_sac_loss"):
         make_safe_sac_loss("gmm", actor, qvalue, threshold=1.0, **common)
     with pytest.raises(ValueError, match="risk_level"):
         make_safe_sac_loss("gmm_adaptive_alpha", actor, qvalue, threshold=1.0, **common)

@@ -7,12 +7,16 @@ import signal
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from recipes.sac_scvar import train
 from tests.training.helpers import toy_config
+from torchrl_scvar.bellman_em import compiled_em_problem
+from torchrl_scvar.envs import make_env
 from torchrl_scvar.objectives import SafeSACLoss
 from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError
-from torchrl_scvar.training.config import ConfigError
+from torchrl_scvar.training.config import ConfigError, resolve_settings
+from torchrl_scvar.training.factories import make_sac_loss
 from torchrl_scvar.training.plot import read_scalar
 from torchrl_scvar.training.run import check_finite_batch
 
@@ -102,7 +106,7 @@ def test_tensorboard_logs_are_trimmed_on_resume(tmp_path):
     shutil.rmtree(run_dir / "checkpoints" / f"{256:012d}")
     (run_dir / "checkpoints" / "latest").write_text(f"{128:012d}")  # as if killed after the first checkpoint
     resume(run_dir)
-    events = EventAccumulator(str(next((run_dir / "logs").rglob("events.out.tfevents.*")).parent))
+    events = EventAccumulator(str(run_dir / "logs" / "train"))  # the hyperparameters have a directory of their own
     events.Reload()
     assert [event.step for event in events.Scalars("train/updates")] == [64, 128, 192, 256]
 
@@ -153,6 +157,120 @@ def test_a_stop_during_the_updates_logs_and_checkpoints_the_batch_it_counted(tmp
     assert torch.load(run_dir / "checkpoints" / f"{saved:012d}" / "state.pt")["counters"]["updates"] == 20
 
 
+def stop_at_update(monkeypatch, number):
+    """SIGINT the process during the ``number``-th update (the loss's forward)."""
+    calls = []
+    forward = SafeSACLoss.forward
+
+    def forward_then_stop(self, batch):
+        calls.append(1)
+        if len(calls) == number:
+            os.kill(os.getpid(), signal.SIGINT)
+        return forward(self, batch)
+
+    monkeypatch.setattr(SafeSACLoss, "forward", forward_then_stop)
+
+
+def test_a_stop_during_the_last_batchs_updates_leaves_a_run_that_resuming_completes(tmp_path, monkeypatch, capsys):
+    run_dir = tmp_path / "run"
+    stop_at_update(monkeypatch, 56)  # in the last batch's updates (49-64): every frame of the budget is collected
+    summary = train(toy_config(run_dir, "algorithm=sac_lag"))
+    assert summary["frames"] == 256 and summary["updates"] == 56 and summary["interrupted"] == 1.0
+    assert f"stopped at 256 frames: {run_dir}" in capsys.readouterr().out
+    counters = torch.load(run_dir / "checkpoints" / f"{256:012d}" / "state.pt")["counters"]
+    assert counters == {"frames": 256, "updates": 56, "updates_owed": 8}
+    monkeypatch.undo()
+    summary = resume(run_dir)
+    assert summary["frames"] == 256 and summary["updates"] == 64 and summary["interrupted"] == 0.0
+    assert torch.load(run_dir / "checkpoints" / f"{256:012d}" / "state.pt")["counters"]["updates_owed"] == 0
+    assert read_scalar(run_dir, "train/updates")[1].tolist() == [16, 32, 48, 56, 64]
+    assert "has finished" in (resume(run_dir) and capsys.readouterr().out)
+
+
+def test_updates_owed_by_a_stop_are_taken_first_on_resume(tmp_path, monkeypatch):
+    run_dir = tmp_path / "run"
+    stop_at_update(monkeypatch, 20)  # in the second batch's updates
+    train(toy_config(run_dir, "algorithm=sac_lag"))
+    monkeypatch.undo()
+    summary = resume(run_dir)
+    assert summary["updates"] == 64  # as a run that was never stopped: 16 per batch of 64 frames
+    assert read_scalar(run_dir, "train/updates")[1].tolist() == [16, 20, 48, 64]
+
+
+def test_a_budget_that_ends_inside_the_warmup_is_refused_before_work(tmp_path):
+    overrides = ["collector.total_frames=128", "collector.init_random_frames=192"]
+    with pytest.raises(ConfigError, match="collector.total_frames=128 ends inside the warm-up"):
+        train(toy_config(tmp_path / "run", *overrides), overrides)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        (
+            ["+loss.alpah=0.1"],
+            "this recipe reads no 'loss.alpah' (+key adds or removes a key); did you mean loss.alpha?",
+        ),
+        (["algorithm=sac_lag", "loss.alpha=0.1"], "loss.alpha: no effect for algorithm=sac_lag (its risk, expectation"),
+        (
+            ["algorithm=sac", "loss.dual=statewise"],
+            "loss.dual: no effect for algorithm=sac (it has no cost constraint)",
+        ),
+        (["algorithm=gmm_ssac", "loss.dual_cap=5"], "loss.dual_cap: no effect for algorithm=gmm_ssac (it is the state"),
+        (["algorithm=wcsac", "loss.num_components=8"], "loss.num_components: no effect for algorithm=wcsac (its cost"),
+        (["algorithm=gmm_ssac_plus", "loss.augmented_scale=5"], "loss.augmented_scale: no effect for algorithm=gmm_"),
+        (["algorithm=cal", "loss.weight_floor=0.1"], "loss.weight_floor: no effect for algorithm=cal"),
+        (["algorithm=ppo_lag"], "algorithm='ppo_lag' is a preset of recipes/ppo_scvar.py: run it there"),
+    ],
+)
+def test_options_the_preset_does_not_read_are_refused_before_work(tmp_path, overrides, expected):
+    with pytest.raises(ConfigError) as error:
+        train(toy_config(tmp_path / "run", *overrides), overrides)
+    assert expected in str(error.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_resume_that_changes_the_build_names_the_run_directory(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_lag"))
+    with pytest.raises(
+        ConfigError, match=f"resume='{run_dir}' continues the run as it was built; these cannot change: "
+    ):
+        resume(run_dir, "algorithm=wcsac")
+
+
+def test_the_run_directory_records_the_values_used_and_what_a_resume_changed(tmp_path):
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=gmm_ssac", "collector.total_frames=128"))
+    resolved = OmegaConf.load(run_dir / "resolved.yaml")
+    assert resolved.resolved.alpha == 0.5 and resolved.resolved.cost_limit == 1.0 and resolved.resolved.horizon == 10
+    assert resolved.resolved.threshold == pytest.approx(0.956179, abs=1e-6)  # Eq. 19 with D 1, T 10, gamma 0.99
+    assert list(resolved.resolved.loc_range) == [0.0, 1.25] and resolved.resolved.dual == "batch"
+    resume(run_dir, "collector.total_frames=256")
+    assert OmegaConf.load(run_dir / "config.yaml").collector.total_frames == 256
+    resumes = OmegaConf.to_container(OmegaConf.load(run_dir / "resolved.yaml").resumes)
+    assert resumes == [{"frames": 128, "changed": {"total_frames": [128, 256]}}]
+
+
+def test_hyperparameters_reach_tensorboard(tmp_path):
+    from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
+    from tensorboard.plugins.hparams import plugin_data_pb2
+
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=wcsac", "logger.backend=tensorboard", "collector.total_frames=128"))
+    events = EventMultiplexer().AddRunsFromDirectory(str(run_dir / "logs"))
+    events.Reload()
+    content = events.PluginRunToTagToContent("hparams")
+    session = next(
+        plugin_data_pb2.HParamsPluginData.FromString(data).session_start_info
+        for tags in content.values()
+        for tag, data in tags.items()
+        if tag == "_hparams_/session_start_info"
+    )
+    hparams = {key: value.ListFields()[0][1] for key, value in session.hparams.items()}
+    assert hparams["algorithm"] == "wcsac" and hparams["alpha"] == 0.5 and hparams["augmented_scale"] == 10.0
+
+
 @pytest.mark.parametrize(
     "overrides, expected",
     [
@@ -164,7 +282,7 @@ def test_a_stop_during_the_updates_logs_and_checkpoints_the_batch_it_counted(tmp
         (["compile.mode=fast"], "compile.mode='fast' is not one of ['default', 'max-autotune', "),
         (["compile.compile=yes"], "compile.compile='yes' must be true or false"),
         (["compile.cudagraphs=true"], "compile.cudagraphs=true needs device=cuda"),
-        (["compile.bellman_em=1"], "compile.bellman_em=1 must be true or false"),
+        (["compile.bellman_em=1"], "compile.bellman_em=1 must be true, false or null"),
     ],
 )
 def test_bad_values_get_one_clear_line_before_any_directory_is_made(tmp_path, overrides, expected):
@@ -181,8 +299,19 @@ def test_a_compiled_em_step_without_a_cpp_compiler_is_refused_before_work(tmp_pa
         raise RuntimeError("no working C++ compiler found")
 
     monkeypatch.setattr(torch._inductor.cpp_builder, "get_cpp_compiler", no_compiler)
-    with pytest.raises(ConfigError, match="compile.bellman_em=true on a CPU needs a C\\+\\+ compiler"):
-        train(toy_config(tmp_path / "run", "algorithm=gmm_ssac", "compile.bellman_em=true"))
+    compiled_em_problem.cache_clear()
+    try:
+        with pytest.raises(
+            ConfigError, match="compile.bellman_em=true on a CPU: torch.compile needs a C\\+\\+ compiler"
+        ):
+            train(toy_config(tmp_path / "run", "algorithm=gmm_ssac", "compile.bellman_em=true"))
+        # By default (null) Bellman-EM is compiled only where it can be: here it runs eagerly, with no warning.
+        critic = make_sac_loss(
+            resolve_settings(toy_config(tmp_path / "eager", "algorithm=gmm_ssac")), make_env("RiskToy")
+        )
+        assert not critic[0].constraint.cost_critic._compiled_em_on("cpu")
+    finally:
+        compiled_em_problem.cache_clear()
     assert not (tmp_path / "run").exists()
     # A preset without a GMM critic compiles nothing, so it needs no compiler.
     assert train(toy_config(tmp_path / "sac_lag", "algorithm=sac_lag", "compile.bellman_em=true"))["frames"] > 0

@@ -37,7 +37,7 @@ def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
 
 
 def test_ppo_recipe_rejects_sac_presets(tmp_path):
-    with pytest.raises(ConfigError, match="algorithm='gmm_ssac' is not one of"):
+    with pytest.raises(ConfigError, match="algorithm='gmm_ssac' is a preset of recipes/sac_scvar.py: run it there"):
         run(toy_config(tmp_path / "run", "algorithm=gmm_ssac", recipe="ppo_scvar"))
 
 
@@ -59,3 +59,27 @@ def test_a_statewise_dual_with_another_signal_is_refused_before_any_directory_is
     with pytest.raises(ConfigError, match="loss.dual=statewise needs loss.dual_signal=states"):
         run(toy_config(tmp_path / "run", "loss.dual=statewise", "loss.dual_signal=initial", recipe="ppo_scvar"))
     assert not (tmp_path / "run").exists()
+
+
+def test_a_stop_during_the_last_batchs_epochs_collects_that_batch_again_on_resume(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    from torchrl_scvar.objectives import SafePPOLoss
+
+    calls, forward = [], SafePPOLoss.forward
+
+    def forward_then_stop(self, batch):
+        calls.append(1)
+        if len(calls) == 14:  # in the last batch's epochs (updates 13-16)
+            os.kill(os.getpid(), signal.SIGINT)
+        return forward(self, batch)
+
+    monkeypatch.setattr(SafePPOLoss, "forward", forward_then_stop)
+    run_dir = tmp_path / "run"
+    summary = run(toy_config(run_dir, "algorithm=ppo_lag", recipe="ppo_scvar"))
+    assert summary["frames"] == 192 and summary["interrupted"] == 1.0  # the cut batch is not counted
+    monkeypatch.undo()
+    summary = run(toy_config(run_dir, f"resume={run_dir}", recipe="ppo_scvar"), [f"resume={run_dir}"])
+    assert summary["frames"] == 256 and summary["interrupted"] == 0.0
+    assert read_scalar(run_dir, "train/updates")[0].tolist() == [64, 128, 192, 256]

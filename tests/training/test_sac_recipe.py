@@ -26,7 +26,8 @@ def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
     assert summary["frames"] == 256
     assert 0 <= summary["violation_rate"] <= 1
     _, updates = read_scalar(tmp_path / "run", "train/updates")
-    assert updates[-1] == 3 * 16  # three batches after the warm-up, a quarter update per frame
+    # As TorchRL's SAC: updates from the batch that reaches init_random_frames (64) on, a quarter update per frame.
+    assert updates.tolist() == [16, 32, 48, 64]
     frames, costs = read_scalar(tmp_path / "run", "eval/episode_cost")
     assert frames.tolist() == [128.0, 256.0] and np.isfinite(costs).all()
     if ALGORITHMS[algorithm].constrained:
@@ -35,15 +36,16 @@ def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
     assert (tmp_path / "run" / "checkpoints" / "latest").read_text() == f"{256:012d}"
 
 
-def test_the_compile_section_switches_the_gmm_critics_compiled_em_step():
-    from benchmarks._timing import make_bench_loss
-    from torchrl_scvar.training.factories import compile_update
+@pytest.mark.parametrize("switch", [True, False, None])
+def test_the_compile_section_sets_the_gmm_critics_compiled_em_option(switch, tmp_path):
+    from torchrl_scvar.envs import make_env
+    from torchrl_scvar.training.config import resolve_settings
+    from torchrl_scvar.training.factories import make_sac_loss
 
-    loss = make_bench_loss("gmm_ssac", torch.device("cpu"), hidden=(8,), num_samples=16)
-    for switch in (True, False):
-        config = {"compile": {"compile": False, "mode": None, "cudagraphs": False, "bellman_em": switch}}
-        compile_update(config, lambda batch: batch, loss)
-        assert loss.constraint.cost_critic.compiled_em is switch
+    value = {True: "true", False: "false", None: "null"}[switch]
+    settings = resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac", f"compile.bellman_em={value}"))
+    loss, _ = make_sac_loss(settings, make_env("RiskToy"))
+    assert loss.constraint.cost_critic.compiled_em is switch  # None: on where torch can compile it
 
 
 @pytest.mark.slow
@@ -55,7 +57,7 @@ def test_a_compiled_update_matches_the_eager_one():
 
     def update_of(compiled):
         torch.manual_seed(0)
-        loss = make_bench_loss("gmm_ssac", torch.device("cpu"), hidden=(32, 32), num_samples=64)
+        loss = make_bench_loss("gmm_ssac", torch.device("cpu"), hidden=(32, 32), num_samples=64, compiled_em=False)
         optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3)
         batch = random_transitions(64, 11, 3, torch.device("cpu"))
 
@@ -66,8 +68,7 @@ def test_a_compiled_update_matches_the_eager_one():
             optimizer.step()
             return out.detach()
 
-        config = {"compile": {"compile": compiled, "mode": None, "cudagraphs": False, "bellman_em": False}}
-        wrapped = compile_update(config, update, loss)
+        wrapped = compile_update({"compile": {"compile": compiled, "mode": None, "cudagraphs": False}}, update)
         assert (wrapped is update) != compiled
         return loss, batch, wrapped
 
@@ -88,7 +89,7 @@ def test_a_compiled_update_matches_the_eager_one():
 @pytest.mark.slow
 def test_the_recipe_trains_with_a_compiled_update(tmp_path):
     summary = run(toy_config(tmp_path / "run", "algorithm=gmm_ssac", "compile.compile=true"))
-    assert summary["frames"] == 256 and summary["updates"] == 3 * 16
+    assert summary["frames"] == 256 and summary["updates"] == 4 * 16
 
 
 def test_gmm_ssac_trains_on_batched_hopper_copies(tmp_path):
@@ -96,7 +97,7 @@ def test_gmm_ssac_trains_on_batched_hopper_copies(tmp_path):
     assert summary["frames"] == 256
     frames, costs = read_scalar(tmp_path / "run", "train/episode_cost")
     _, updates = read_scalar(tmp_path / "run", "train/updates")
-    assert updates[-1] == 3 * 16
+    assert updates[-1] == 4 * 16
     # Random early actions make the hopper fall: episodes end in the batches, each costing at most its length.
     assert len(costs) and ((costs >= 0) & (costs <= 256)).all()
     state = torch.load(tmp_path / "run" / "checkpoints" / f"{256:012d}" / "state.pt", weights_only=False)

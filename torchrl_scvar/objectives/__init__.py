@@ -22,10 +22,12 @@ from torchrl_scvar.objectives.presets import (
     PPO_ALGORITHMS,
     Algorithm,
     ConstraintOptions,
+    TaskConstraint,
     make_constraint,
     make_risk,
     make_safe_ppo_loss,
     make_safe_sac_loss,
+    task_constraint,
 )
 from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
@@ -50,10 +52,12 @@ __all__ = [
     "SafeSACLoss",
     "StatewiseLagrange",
     "ScalarCostCritic",
+    "TaskConstraint",
     "constrained",
     "discounted_threshold",
     "make_constraint",
     "make_risk",
     "make_safe_ppo_loss",
     "make_safe_sac_loss",
+    "task_constraint",
 ]

@@ -28,6 +28,7 @@ from torchrl.objectives.utils import _vmap_func
 from torchrl_scvar._validation import (
     check_batch_entry,
     check_choice,
+    check_nonnegative_number,
     check_positive_int,
     check_probability,
     validation,
@@ -54,8 +55,7 @@ def discounted_threshold(cost_limit: float, gamma: float, horizon: int) -> float
 
     With gamma 0.99: D = 10, T = 1000 gives 1.0; D = 25, T = 1000 gives 2.5; D = 25, T = 500 gives 4.967.
     """
-    if not isinstance(cost_limit, (int, float)) or isinstance(cost_limit, bool) or not cost_limit >= 0:
-        raise ValueError(f"cost_limit must be a number >= 0; got {cost_limit!r}.")
+    cost_limit = check_nonnegative_number(cost_limit, "cost_limit")
     check_probability(gamma, "gamma")
     check_positive_int(horizon, "horizon")
     if gamma == 1:
@@ -109,8 +109,7 @@ class CostConstraint(nn.Module):
             raise ValueError(f"cost_critic must be a CostCritic; got {type(cost_critic).__name__}.")
         if not isinstance(risk, RiskMeasure):
             raise ValueError(f"risk must be a RiskMeasure; got {type(risk).__name__}.")
-        if not isinstance(threshold, (int, float)) or not threshold >= 0:
-            raise ValueError(f"threshold (the cost limit d) must be a number >= 0; got {threshold!r}.")
+        threshold = check_nonnegative_number(threshold, "threshold (the per-step threshold d)")
         check_probability(gamma, "gamma")
         if not augmented_scale >= 0:
             raise ValueError(f"augmented_scale must be >= 0; got {augmented_scale}.")
@@ -415,6 +414,9 @@ def _read_cost(tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Si
     cost = check_batch_entry(tensordict.get(nested), str(nested), batch_shape)
     if not cost.is_floating_point():
         raise ValueError(f"the cost at {nested} must be a floating-point tensor; got {cost.dtype}.")
+    # One reduction per update; a compiled update leaves it to the recipe's per-batch check (no graph break).
+    if not torch.compiler.is_compiling() and not bool(torch.isfinite(cost).all()):
+        raise ValueError(f"the cost at {nested} has NaN or infinite values: check the environment's cost.")
     return cost
 
 

@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor
 
 from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
-from torchrl_scvar.bellman_em import bellman_em_target, blend_sizes
+from torchrl_scvar.bellman_em import bellman_em_target, blend_sizes, compiled_em_problem
 from torchrl_scvar.mixture import DEFAULT_MIN_SCALE, SAMPLING_METHODS, reseed_dead_component
 
 __all__ = [
@@ -206,8 +206,9 @@ class GMMCostCritic(CostCritic):
         regression: ``"parameters"`` (default) or ``"moments"``.
         reseed_dead: where a target's lightest component is dead, split its heaviest one in its place
             (:func:`~torchrl_scvar.mixture.reseed_dead_component`; ours, off by default: the paper lets them be).
-        compiled_em: Bellman-EM through ``torch.compile`` (the same targets up to float rounding,
-            faster; see :func:`~torchrl_scvar.bellman_em_target`). An attribute of the same name switches it later.
+        compiled_em: Bellman-EM through ``torch.compile`` (the same targets up to float rounding, faster, with
+            an eager fallback; see :func:`~torchrl_scvar.bellman_em_target`); None (default): on where a CPU
+            kernel can be built (:func:`~torchrl_scvar.bellman_em.compiled_em_problem`) or on a GPU.
     """
 
     expected_outputs = 3
@@ -224,7 +225,7 @@ class GMMCostCritic(CostCritic):
         regression: str = "parameters",
         min_scale: float = DEFAULT_MIN_SCALE,
         reseed_dead: bool = False,
-        compiled_em: bool = False,
+        compiled_em: bool | None = None,
     ) -> None:
         super().__init__(network)
         check_positive_int(num_components, "num_components")
@@ -268,9 +269,14 @@ class GMMCostCritic(CostCritic):
             em_iters=self.em_iters,
             method=self.method,
             min_scale=self.min_scale,
-            compiled_em=self.compiled_em,
+            compiled_em=self._compiled_em_on(loc.device.type),
         )
         return reseed_dead_component(*target) if self.reseed_dead else target
+
+    def _compiled_em_on(self, device_type: str) -> bool:
+        if self.compiled_em is None:
+            return compiled_em_problem(device_type) is None
+        return self.compiled_em
 
     def regression_loss(self, prediction, target):
         loc, scale, weight = self.mixture(prediction)

@@ -40,10 +40,11 @@ from dataclasses import dataclass
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from torchrl.objectives.utils import ValueEstimators
 
-from torchrl_scvar._validation import check_choice, check_positive_int, check_probability
+from torchrl_scvar._validation import check_choice, check_nonnegative_number, check_positive_int, check_probability
+from torchrl_scvar.envs import EnvInfo, env_info
 from torchrl_scvar.mixture import DEFAULT_MIN_SCALE
 from torchrl_scvar.modules import POSITIVE_MAPS, make_cost_critic
-from torchrl_scvar.objectives.constraint import DUALS, CostConstraint
+from torchrl_scvar.objectives.constraint import DUALS, CostConstraint, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import (
     REGRESSIONS,
     EnsembleCostCritic,
@@ -70,10 +71,12 @@ __all__ = [
     "ConstraintOptions",
     "PPO_ALGORITHMS",
     "Algorithm",
+    "TaskConstraint",
     "make_constraint",
     "make_risk",
     "make_safe_ppo_loss",
     "make_safe_sac_loss",
+    "task_constraint",
 ]
 
 RISKS = ("expectation", "gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "ucb", "max_scvar_mixture_cvar")
@@ -236,8 +239,11 @@ class ConstraintOptions:
     The settings of :data:`PRESET_OPTIONS` (regression, weight_floor, reseed_dead, dual, nonnegative_loc,
     positive_map, scvar_excess) default to
     None: the preset's value (``gmm_ssac_plus`` sets them), else the paper's.
-        loc_range: where the GMM head spreads its initial locations; None: ``(0, max_cost / (1 - gamma))``, the
-            range of discounted cost returns when each step costs at most ``max_cost``.
+        loc_range: where the GMM head spreads its initial locations: the range of the task's discounted cost
+            returns, required by the GMM presets (:func:`task_constraint` gives it for a known env; no default,
+            since a range from another task leaves the critic's components where no return lies).
+        compiled_em: Bellman-EM through ``torch.compile`` (:class:`~torchrl_scvar.objectives.GMMCostCritic`);
+            None: on where torch can compile it (a C++ compiler for CPU kernels), with an eager fallback.
         reseed_dead: where a GMM target's lightest component is dead, split its heaviest one in its place (ours).
         ensemble_size: CAL's number of cost critics.
         ucb_k: the UCB's number of standard deviations (CAL, gmm_cal).
@@ -265,7 +271,7 @@ class ConstraintOptions:
     sampling: str = "allocate"
     min_scale: float = DEFAULT_MIN_SCALE
     loc_range: tuple[float, float] | None = None
-    max_cost: float = 1.0
+    compiled_em: bool | None = None
     reseed_dead: bool | None = None
     nonnegative_loc: bool | None = None
     positive_map: str | None = None
@@ -296,8 +302,6 @@ class ConstraintOptions:
             raise ValueError("fixed_lagrange is for one kappa; dual='statewise' learns kappa(s).")
         check_positive_int(self.num_components, "num_components")
         check_positive_int(self.ensemble_size, "ensemble_size")
-        if not self.max_cost > 0:
-            raise ValueError(f"max_cost must be > 0; got {self.max_cost}.")
         if self.alpha is not None:
             check_probability(self.alpha, "alpha")
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -313,6 +317,45 @@ class ConstraintOptions:
             for name, paper in PRESET_OPTIONS.items()
         }
         return dataclasses.replace(self, **values)
+
+
+@dataclass(frozen=True)
+class TaskConstraint:
+    """The task-dependent settings of a constraint: what must come from the task, never from a default."""
+
+    cost_limit: float
+    """D: the episodic cost limit."""
+    horizon: int
+    """T: the episode length."""
+    threshold: float
+    """d: the per-step threshold (Eq. 19 from D, T and gamma unless given)."""
+    loc_range: tuple[float, float]
+    """``(0, the largest discounted cost return)``: where a GMM head spreads its initial locations."""
+
+
+def task_constraint(
+    env: str | EnvInfo,
+    gamma: float = 0.99,
+    *,
+    cost_limit: float | None = None,
+    horizon: int | None = None,
+    threshold: float | None = None,
+) -> TaskConstraint:
+    """The :class:`TaskConstraint` of a known env (a name of :data:`~torchrl_scvar.envs.ENVS`, or its
+    :class:`~torchrl_scvar.envs.EnvInfo`), the env's D and T unless given; what the recipes use. E.g.::
+
+        task = task_constraint("RiskToy", gamma=0.99)
+        loss = make_safe_sac_loss("gmm_ssac", actor, qvalue, observation_dim=16, action_dim=1,
+                                  threshold=task.threshold, options=ConstraintOptions(loc_range=task.loc_range))
+    """
+    info = env if isinstance(env, EnvInfo) else env_info(env)
+    check_probability(gamma, "gamma")
+    cost_limit = info.cost_limit if cost_limit is None else check_nonnegative_number(cost_limit, "cost_limit")
+    horizon = info.horizon if horizon is None else horizon
+    check_positive_int(horizon, "horizon")
+    threshold = discounted_threshold(cost_limit, gamma, horizon) if threshold is None else threshold
+    threshold = check_nonnegative_number(threshold, "threshold")
+    return TaskConstraint(cost_limit, horizon, threshold, (0.0, info.max_cost_return(gamma)))
 
 
 def make_constraint(
@@ -344,15 +387,18 @@ def make_constraint(
         weight_floor=options.weight_floor,
         excess_over=threshold if options.scvar_excess else None,
     )
-    loc_range = options.loc_range
-    if loc_range is None:
-        loc_range = (0.0, options.max_cost / (1 - gamma) if gamma < 1 else options.max_cost * 100)
+    if spec.cost_critic == "gmm" and cost_critic_network is None and options.loc_range is None:
+        raise ValueError(
+            f"{algorithm!r} needs options.loc_range, the range of the task's discounted cost returns that its GMM "
+            "head spreads its initial locations over: task_constraint(env, gamma).loc_range for a known env, "
+            "else (0, largest step cost * (1 - gamma^T) / (1 - gamma))."
+        )
     network = cost_critic_network or make_cost_critic(
         spec.cost_critic,
         in_features,
         options.hidden,
         num_components=options.num_components,
-        loc_range=loc_range,
+        loc_range=options.loc_range,
         min_scale=options.min_scale,
         nonnegative_loc=options.nonnegative_loc,
         positive_map=options.positive_map,
@@ -375,11 +421,12 @@ def make_constraint(
             regression=options.regression,
             min_scale=options.min_scale,
             reseed_dead=options.reseed_dead,
+            compiled_em=options.compiled_em,
         )
     return CostConstraint(
         critic,
         risk,
-        threshold,
+        check_nonnegative_number(threshold, "threshold"),
         lagrange=_make_lagrange(spec, options, observation_dim),
         dual=options.dual,
         gamma=gamma,
@@ -412,7 +459,7 @@ def make_safe_sac_loss(
     *,
     observation_dim: int,
     action_dim: int,
-    threshold: float = 0.0,
+    threshold: float | None = None,
     gamma: float = 0.99,
     options: ConstraintOptions | None = None,
     sac_kwargs: dict | None = None,
@@ -424,11 +471,14 @@ def make_safe_sac_loss(
         actor_network, qvalue_network: SAC's networks (:func:`~torchrl_scvar.modules.make_actor`,
             :func:`~torchrl_scvar.modules.make_qvalue`; the adaptive-alpha preset needs the actor's risk-level head).
         observation_dim, action_dim: sizes of the (s, a) cost critic's inputs.
-        threshold: the per-step threshold d (Eq. 19).
+        threshold: the per-step threshold d (Eq. 19), required by every constrained preset
+            (``task_constraint(env, gamma).threshold`` for a known env).
         gamma: discount of rewards and costs.
-        options: the constraint's settings (:class:`ConstraintOptions`).
+        options: the constraint's settings (:class:`ConstraintOptions`; the GMM presets need its ``loc_range``).
         sac_kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments.
     """
+    _check_family(algorithm, ALGORITHMS, "make_safe_sac_loss", PPO_ALGORITHMS, "make_safe_ppo_loss")
+    threshold = _required_threshold(algorithm, threshold)
     constraint = make_constraint(
         algorithm,
         observation_dim + action_dim,
@@ -448,7 +498,7 @@ def make_safe_ppo_loss(
     value_network: TensorDictModule,
     *,
     observation_dim: int,
-    threshold: float = 0.0,
+    threshold: float | None = None,
     gamma: float = 0.99,
     gae_lambda: float = 0.95,
     dual_signal: str = "states",
@@ -457,9 +507,10 @@ def make_safe_ppo_loss(
     ppo_kwargs: dict | None = None,
 ) -> SafePPOLoss:
     """The :class:`SafePPOLoss` of a PPO preset (``ppo``, ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``), its value
-    estimator GAE(gamma, gae_lambda); the cost critic is over states. ``options``: see :class:`ConstraintOptions`."""
-    if algorithm not in PPO_ALGORITHMS:
-        raise ValueError(f"unknown PPO algorithm {algorithm!r}; known: {sorted(PPO_ALGORITHMS)}.")
+    estimator GAE(gamma, gae_lambda); the cost critic is over states. ``threshold`` (d) and ``options`` as in
+    :func:`make_safe_sac_loss`."""
+    _check_family(algorithm, PPO_ALGORITHMS, "make_safe_ppo_loss", ALGORITHMS, "make_safe_sac_loss")
+    threshold = _required_threshold(algorithm, threshold)
     constraint = make_constraint(
         algorithm,
         observation_dim,
@@ -480,3 +531,24 @@ def make_safe_ppo_loss(
     )
     loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=gae_lambda)
     return loss
+
+
+def _check_family(algorithm: str, family: dict, factory: str, other: dict, other_factory: str) -> None:
+    """A ``ValueError`` unless ``algorithm`` is a preset of ``family``; a preset of the other family is pointed to
+    its factory."""
+    if algorithm in other:
+        raise ValueError(f"{algorithm!r} is not a preset of {factory}: build it with {other_factory}.")
+    if algorithm not in family:
+        raise ValueError(f"unknown algorithm {algorithm!r} for {factory}; known: {sorted(family)}.")
+
+
+def _required_threshold(algorithm: str, threshold) -> float:
+    """d of a constrained preset, a ``ValueError`` where it is missing; an unconstrained one ignores it."""
+    if threshold is None:
+        if check_algorithm(algorithm).constrained:
+            raise ValueError(
+                f"{algorithm!r} needs threshold, the per-step threshold d of its constraint (Eq. 19): "
+                "task_constraint(env, gamma).threshold for a known env, else discounted_threshold(D, gamma, T)."
+            )
+        return 0.0
+    return check_nonnegative_number(threshold, "threshold")

@@ -48,8 +48,8 @@ def trim_logs(run_dir: Path, frames: int) -> None:
 def episode_statistics(data: TensorDictBase, cost_limit: float) -> dict[str, float]:
     """Mean episode reward and cost, and the fraction of episodes over the cost limit, of the episodes that end in
     ``data`` (empty if none does)."""
-    done = data.get(("next", "done"))
-    if not bool(done.any()):
+    done = data.get(("next", "done"), None)
+    if done is None or not bool(done.any()):  # None: no new frames (the updates a stop left owed)
         return {}
     reward = data.get(("next", "episode_reward"))[done]
     cost = data.get(("next", "episode_cost"))[done]

@@ -4,9 +4,11 @@ resolved once, with the environment's facts, into the :class:`Settings` everythi
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import difflib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+from torchrl_scvar.bellman_em import compiled_em_problem
 from torchrl_scvar.envs import ENVS, EnvInfo
 from torchrl_scvar.modules import POSITIVE_MAPS
 from torchrl_scvar.objectives import (
@@ -17,7 +19,7 @@ from torchrl_scvar.objectives import (
     REGRESSIONS,
     Algorithm,
     ConstraintOptions,
-    discounted_threshold,
+    task_constraint,
 )
 from torchrl_scvar.training.factories import COLLECTORS, LOGGERS, STORAGES
 
@@ -72,9 +74,15 @@ COMMON_NUMBERS = {
 # Named choices whose null means the preset's value (or, for compile.mode, torch's default).
 NULLABLE_CHOICES = ("loss.regression", "loss.dual", "loss.positive_map", "compile.mode")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs", "compile.bellman_em")
-# Switches whose null means the preset's value.
-NULLABLE_SWITCHES = ("loss.reseed_dead", "loss.nonnegative_loc", "loss.scvar_excess", "loss.nonnegative_coefficient")
+SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
+# Switches whose null means the preset's value (for compile.bellman_em: on where torch can compile it).
+NULLABLE_SWITCHES = (
+    "loss.reseed_dead",
+    "loss.nonnegative_loc",
+    "loss.scvar_excess",
+    "loss.nonnegative_coefficient",
+    "compile.bellman_em",
+)
 COMMON_CHOICES = {
     "env": ENVS,
     "collector.kind": COLLECTORS,
@@ -89,8 +97,9 @@ COMMON_CHOICES = {
 
 @dataclass(frozen=True)
 class Recipe:
-    """What one recipe accepts beyond the common keys: its presets, numeric ranges and named choices."""
+    """What one recipe accepts beyond the common keys: its script, presets, numeric ranges and named choices."""
 
+    script: str
     algorithms: Mapping[str, Algorithm]
     numbers: Mapping[str, Number] = field(default_factory=dict)
     choices: Mapping[str, object] = field(default_factory=dict)
@@ -98,6 +107,7 @@ class Recipe:
 
 RECIPES = {
     "sac_scvar": Recipe(
+        "recipes/sac_scvar.py",
         ALGORITHMS,
         {
             "collector.init_random_frames": Number(0, integer=True),
@@ -111,6 +121,7 @@ RECIPES = {
         {"replay_buffer.storage": STORAGES, "loss.dual": DUALS},
     ),
     "ppo_scvar": Recipe(
+        "recipes/ppo_scvar.py",
         PPO_ALGORITHMS,
         {
             "loss.clip_epsilon": Number(0, 1, open_low=True),
@@ -138,16 +149,24 @@ def _get(config: Mapping, dotted: str):
     return value
 
 
-def validate_config(config: Mapping, recipe: Recipe) -> None:
+def validate_config(config: Mapping, recipe: Recipe, overrides: Sequence[str] = ()) -> None:
     """Raise :class:`ConfigError` listing every problem of a recipe configuration (a mapping, e.g. an OmegaConf
-    ``DictConfig``)."""
+    ``DictConfig``); ``overrides``, the command line's ``key=value`` items, are refused where they add a key
+    (``+key=...``) or set an option the preset does not use (:func:`ignored_option`)."""
     problems = []
-    for key, accepted in {"algorithm": recipe.algorithms, **COMMON_CHOICES, **recipe.choices}.items():
+    algorithm = _get(config, "algorithm")
+    elsewhere = [other.script for other in RECIPES.values() if algorithm in other.algorithms]
+    if algorithm not in recipe.algorithms and elsewhere:
+        problems.append(f"algorithm={algorithm!r} is a preset of {elsewhere[0]}: run it there")
+    for key, accepted in {**COMMON_CHOICES, **recipe.choices}.items():
         value = _get(config, key)
         if value is None and key in NULLABLE_CHOICES:
             continue
         if value not in accepted:
             problems.append(f"{key}={value!r} is not one of {sorted(accepted)}")
+    if algorithm not in recipe.algorithms and not elsewhere:
+        problems.append(f"algorithm={algorithm!r} is not one of {sorted(recipe.algorithms)}")
+    problems += _override_problems(config, recipe, overrides)
     for key in ("device", "env_device"):
         problem = _device_problem(key, _get(config, key))
         problems += [problem] if problem else []
@@ -162,10 +181,11 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
         problems.append(f"loss.dual=statewise needs loss.dual_signal=states (got {loss['dual_signal']!r})")
     if _get(config, "compile.cudagraphs") is True and not str(_get(config, "device")).startswith("cuda"):
         problems.append("compile.cudagraphs=true needs device=cuda (CUDA graphs capture GPU work)")
-    preset = recipe.algorithms.get(_get(config, "algorithm"))
+    preset = recipe.algorithms.get(algorithm)
     gmm_critic = preset is not None and preset.cost_critic == "gmm"
     if gmm_critic and _get(config, "compile.bellman_em") is True and not str(_get(config, "device")).startswith("cuda"):
-        problems += [problem] if (problem := _cpp_compiler_problem()) else []
+        if problem := compiled_em_problem("cpu"):
+            problems.append(f"compile.bellman_em=true on a CPU: {problem}; set it false, or null to fall back")
     for key in _get(config, "optim.lr"):
         problem = Number(0, open_low=True).problem(f"optim.lr.{key}", _get(config, f"optim.lr.{key}"))
         problems += [problem] if problem else []
@@ -177,8 +197,14 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
         envs, workers, kind = (
             _get(config, key) for key in ("collector.num_envs", "collector.num_workers", "collector.kind")
         )
+        warmup = config["collector"].get("init_random_frames", 0)
         if frames < batch:
             problems.append(f"collector.total_frames={frames} is smaller than collector.frames_per_batch={batch}")
+        elif frames < warmup:
+            problems.append(
+                f"collector.total_frames={frames} ends inside the warm-up (collector.init_random_frames={warmup}): "
+                "no update would run; lower init_random_frames or raise total_frames"
+            )
         elif frames % batch:
             problems.append(f"collector.total_frames={frames} must be a multiple of collector.frames_per_batch={batch}")
         if ENVS[_get(config, "env")].family == "safety_gymnasium" and envs != 1:
@@ -193,6 +219,82 @@ def validate_config(config: Mapping, recipe: Recipe) -> None:
             )
     if problems:
         raise ConfigError("invalid configuration:\n  - " + "\n  - ".join(problems))
+
+
+def _override_key(override: str) -> tuple[str, str]:
+    """``(prefix, key)`` of a Hydra command-line override: ``+``, ``++``, ``~`` or ``""``, and the dotted key."""
+    key = override.split("=", 1)[0]
+    prefix = key[: len(key) - len(key.lstrip("+~"))]
+    return prefix, key[len(prefix) :]
+
+
+def _override_problems(config: Mapping, recipe: Recipe, overrides: Sequence[str]) -> list[str]:
+    problems = []
+    for override in overrides:
+        prefix, key = _override_key(override)
+        if key in ("resume", "hydra") or key.startswith("hydra."):
+            continue
+        if prefix in ("+", "++", "~"):
+            known = [name for name in _dotted_keys(config) if name != key]
+            close = difflib.get_close_matches(key, known, n=1)
+            hint = f"; did you mean {close[0]}?" if close else ""
+            problems.append(f"{override!r}: this recipe reads no {key!r} ({prefix}key adds or removes a key){hint}")
+            continue
+        preset = recipe.algorithms.get(config["algorithm"])
+        if preset is not None and (reason := ignored_option(key, config["algorithm"], preset, config)):
+            problems.append(f"{key}: no effect for algorithm={config['algorithm']} ({reason})")
+    return problems
+
+
+def _dotted_keys(config: Mapping, prefix: str = "") -> list[str]:
+    keys = []
+    for name, value in config.items():
+        if name == "hydra":
+            continue
+        keys += _dotted_keys(value, f"{prefix}{name}.") if isinstance(value, Mapping) else [f"{prefix}{name}"]
+    return keys
+
+
+GMM_OPTIONS = (
+    "loss.num_components",
+    "loss.blend",
+    "loss.num_samples",
+    "loss.regression",
+    "loss.reseed_dead",
+    "loss.nonnegative_loc",
+    "loss.positive_map",
+    "loss.loc_range",
+    "compile.bellman_em",
+)
+CONSTRAINT_OPTIONS = (
+    "loss.dual",
+    "loss.dual_signal",
+    "loss.nonnegative_coefficient",
+    "threshold",
+    "optim.lr.cost_critic",
+    "optim.lr.lagrange",
+)
+TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
+
+
+def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -> str | None:
+    """Why the option ``key`` has no effect for the preset ``name`` (``algorithm``) of ``config``, or None."""
+    if not algorithm.constrained and (key in CONSTRAINT_OPTIONS + GMM_OPTIONS or key.startswith("loss.dual")):
+        return "it has no cost constraint"
+    if key == "loss.alpha" and algorithm.risk not in TAIL_RISKS:
+        return f"its risk, {algorithm.risk}, has no tail level"
+    if key in GMM_OPTIONS and algorithm.cost_critic != "gmm":
+        return f"its cost critic is {algorithm.cost_critic}, not a GMM"
+    if key == "loss.weight_floor" and algorithm.risk not in ("scvar", "max_scvar_mixture_cvar"):
+        return "it is a weight floor of SCVaR's components"
+    if key == "loss.scvar_excess" and algorithm.risk != "scvar":
+        return "it is an excess of SCVaR's components"
+    dual = config["loss"].get("dual") or dict(algorithm.options).get("dual", "batch")
+    if key == "loss.augmented_scale" and dual != "batch":
+        return f"the augmented term applies to loss.dual=batch, not {dual}"
+    if key in ("loss.dual_cap", "loss.dual_warmup") and dual != "statewise":
+        return f"it is the state-wise multiplier's, and loss.dual is {dual}"
+    return None
 
 
 def _device_problem(key: str, value) -> str | None:
@@ -225,26 +327,54 @@ class Settings:
     """The preset's constraint settings from the ``loss`` section (the GMM head's ``loc_range`` defaults to the
     env's range of discounted cost returns)."""
 
-
-def _cpp_compiler_problem() -> str | None:
-    """Why torch.compile cannot build CPU kernels here (it needs a C++ compiler), or None."""
-    from torch._inductor.cpp_builder import get_cpp_compiler
-
-    try:
-        get_cpp_compiler()
-    except Exception as error:  # inductor raises its own exception types, which vary between torch versions
-        return f"compile.bellman_em=true on a CPU needs a C++ compiler for torch.compile ({error}); set it false"
-    return None
+    def resolved(self) -> dict[str, object]:
+        """The values a run uses where its configuration says null (the preset's, the env's, Eq. 19's), flat:
+        what the run directory and the loggers' hyperparameters record."""
+        algorithm = self.algorithm
+        options = self.constraint.for_preset(algorithm)
+        values = {
+            "algorithm": self.config["algorithm"],
+            "env": self.config["env"],
+            "seed": self.config["seed"],
+            "gamma": self.config["gamma"],
+            "cost_limit": self.cost_limit,
+            "horizon": self.horizon,
+            "threshold": self.threshold,
+            "total_frames": self.config["collector"]["total_frames"],
+        }
+        if not algorithm.constrained:
+            return values
+        values.update(
+            cost_critic=algorithm.cost_critic,
+            risk=algorithm.risk,
+            alpha=algorithm.alpha if options.alpha is None else options.alpha,
+            dual=options.dual,
+            augmented_scale=algorithm.augmented_scale if options.augmented_scale is None else options.augmented_scale,
+            nonnegative_coefficient=(
+                algorithm.nonnegative_coefficient
+                if options.nonnegative_coefficient is None
+                else options.nonnegative_coefficient
+            ),
+        )
+        if algorithm.cost_critic == "gmm":
+            values.update(
+                {name: getattr(options, name) for name in ("num_components", "blend", "num_samples", "loc_range")},
+                regression=options.regression,
+                weight_floor=options.weight_floor,
+                scvar_excess=options.scvar_excess,
+                reseed_dead=options.reseed_dead,
+                nonnegative_loc=options.nonnegative_loc,
+                positive_map=options.positive_map,
+            )
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in values.items()}
 
 
 def resolve_settings(config: Mapping) -> Settings:
     """The :class:`Settings` of a validated recipe configuration."""
     info = ENVS[config["env"]]
     gamma = config["gamma"]
-    cost_limit = info.cost_limit if config["cost_limit"] is None else float(config["cost_limit"])
-    horizon = info.horizon if config["horizon"] is None else int(config["horizon"])
-    threshold = (
-        discounted_threshold(cost_limit, gamma, horizon) if config["threshold"] is None else float(config["threshold"])
+    task = task_constraint(
+        info, gamma, cost_limit=config["cost_limit"], horizon=config["horizon"], threshold=config["threshold"]
     )
     hidden = (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
     loss = config["loss"]
@@ -263,7 +393,8 @@ def resolve_settings(config: Mapping) -> Settings:
         augmented_scale=loss["augmented_scale"],
         nonnegative_coefficient=loss["nonnegative_coefficient"],
         **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
-        loc_range=tuple(loss["loc_range"] or (0.0, info.max_cost_return(gamma))),
+        loc_range=tuple(loss["loc_range"] or task.loc_range),
+        compiled_em=config["compile"]["bellman_em"],
     )
     algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
-    return Settings(config, algorithm, info, cost_limit, horizon, threshold, hidden, options)
+    return Settings(config, algorithm, info, task.cost_limit, task.horizon, task.threshold, hidden, options)

@@ -26,7 +26,6 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.modules import make_actor, make_qvalue, make_value
 from torchrl_scvar.objectives import (
-    GMMCostCritic,
     SafePPOLoss,
     SafeSACLoss,
     make_safe_ppo_loss,
@@ -123,15 +122,13 @@ def make_optimizer(config: Mapping, loss: SafeSACLoss | SafePPOLoss) -> torch.op
     )
 
 
-def compile_update(config: Mapping, update: Callable, loss) -> Callable:
+def compile_update(config: Mapping, update: Callable) -> Callable:
     """``update`` as the ``compile`` section asks: eager, ``torch.compile(update, mode=...)`` with ``compile``, and
     captured in a :class:`~tensordict.nn.CudaGraphModule` with ``cudagraphs`` (CUDA), as in TorchRL's
     sota-implementations. The update must return what it computed (no side effects beyond the parameters').
-    ``bellman_em`` compiles only the Bellman-EM target of ``loss``'s GMM critic, which pays on CPU where a compiled
-    update does not (docs/benchmarks.md)."""
+    (``compile.bellman_em``, which compiles only a GMM critic's Bellman-EM target and pays on CPU where a compiled
+    update does not, is an option of the loss: :class:`~torchrl_scvar.objectives.ConstraintOptions`.)"""
     options = config["compile"]
-    if loss.constraint is not None and isinstance(loss.constraint.cost_critic, GMMCostCritic):
-        loss.constraint.cost_critic.compiled_em = options["bellman_em"]
     if options["compile"]:
         update = torch.compile(update, mode=options["mode"])
     if options["cudagraphs"]:
@@ -293,9 +290,11 @@ def _tensorboard_logger(config: Mapping, run_dir: Path, resume_frames: int | Non
     from torchrl.record.loggers import TensorboardLogger
 
     class ResumingTensorboardLogger(TensorboardLogger):
-        # purge_step: TensorBoard hides the events a killed run logged past the checkpoint it resumes from.
+        # purge_step: TensorBoard hides the events a killed run logged past the checkpoint it resumes from (those
+        # at a later step than its frame count; the checkpoint's own step stays).
         def _create_experiment(self) -> SummaryWriter:
-            return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=resume_frames)
+            purge_step = None if resume_frames is None else resume_frames + 1
+            return SummaryWriter(log_dir=os.path.join(self.log_dir, self.exp_name), purge_step=purge_step)
 
     return ResumingTensorboardLogger(exp_name="train", log_dir=str(run_dir / "logs"))
 

@@ -5,6 +5,8 @@ checkpoint) is in the recipe, where a reader sees it.
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 import time
 from collections.abc import Iterator, Mapping, Sequence
@@ -13,7 +15,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError, restore_rng_state, rng_state
 from torchrl_scvar.training.common import (
@@ -32,9 +34,20 @@ from torchrl_scvar.training.config import RECIPES, ConfigError, Settings, resolv
 from torchrl_scvar.training.factories import make_logger, select_device
 from torchrl_scvar.utils import configure_cpu_allocator
 
-__all__ = ["CONFIG_FILE", "RESUME_FIXED", "Run", "check_finite_batch", "exit_on_config_error", "prepare_run"]
+__all__ = [
+    "CONFIG_FILE",
+    "RESOLVED_FILE",
+    "RESUME_FIXED",
+    "STATUS_FILE",
+    "Run",
+    "check_finite_batch",
+    "exit_on_config_error",
+    "prepare_run",
+]
 
 CONFIG_FILE = "config.yaml"
+RESOLVED_FILE = "resolved.yaml"
+STATUS_FILE = "status.json"
 
 
 # What a resumed run keeps from its stored configuration: changing these would not fit its checkpoint.
@@ -47,12 +60,13 @@ def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[Dict
 
     With ``resume=<run dir>`` the configuration stored in that directory is used, with this invocation's
     command-line overrides (but ``resume``) on top; keys it lacks (options added after the run began) take today's
-    defaults, which keep the earlier behaviour; otherwise the directory is ``run_dir`` or
-    ``runs/<algorithm>-<env>-s<seed>-<time>``, which must not hold a run already, and the configuration is stored
-    there.
+    defaults, which keep the earlier behaviour; the caller stores it back once it is known to be valid
+    (:func:`store_config`). Otherwise the directory is ``run_dir`` or ``runs/<algorithm>-<env>-s<seed>-<time>``,
+    which must not hold a run already, and the configuration is stored there.
     """
     if config.resume:
-        run_dir = Path(config.resume)
+        resume = str(config.resume)
+        run_dir = Path(resume)
         stored = run_dir / CONFIG_FILE
         if not stored.is_file():
             missing = f"no {CONFIG_FILE} there" if run_dir.is_dir() else "no such directory"
@@ -70,10 +84,10 @@ def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[Dict
         ]
         if changed:
             raise ConfigError(
-                f"invalid configuration:\n  - resume={config.resume!r} continues the run as it was built; these "
+                f"invalid configuration:\n  - resume={resume!r} continues the run as it was built; these "
                 f"cannot change: {', '.join(changed)}"
             )
-        config.resume = str(run_dir)
+        config.resume = resume
         return config, run_dir, True
     name = f"{config.algorithm}-{config.env}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
     run_dir = Path(config.run_dir) if config.run_dir else Path("runs") / name
@@ -83,8 +97,33 @@ def prepare_run(config: DictConfig, overrides: Sequence[str] = ()) -> tuple[Dict
             f"resume={run_dir}, or choose another run_dir"
         )
     run_dir.mkdir(parents=True, exist_ok=True)
-    OmegaConf.save(config, run_dir / CONFIG_FILE)
+    store_config(config, run_dir)
     return config, run_dir, False
+
+
+def store_config(config: DictConfig, run_dir: Path) -> None:
+    """Write ``config.yaml`` atomically (a temporary file renamed): a kill never leaves half a configuration."""
+    temporary = run_dir / f".{CONFIG_FILE}.tmp"
+    OmegaConf.save(config, temporary)
+    os.replace(temporary, run_dir / CONFIG_FILE)
+
+
+def record_resolved(run_dir: Path, resolved: Mapping, frames: int) -> None:
+    """Append to ``resolved.yaml`` the values this start of the run uses (:meth:`Settings.resolved`): all of them at
+    the first start, and at a resume the ones that changed (``{key: [before, now]}``) with the frame it resumed at."""
+    path = run_dir / RESOLVED_FILE
+    history = OmegaConf.to_container(OmegaConf.load(path)) if path.is_file() else {"resolved": None, "resumes": []}
+    if history["resolved"] is None:
+        history["resolved"] = dict(resolved)
+    else:
+        current = dict(history["resolved"])
+        for resume in history["resumes"]:
+            current.update({key: change[1] for key, change in resume["changed"].items()})
+        changed = {key: [current.get(key), value] for key, value in resolved.items() if current.get(key) != value}
+        history["resumes"].append({"frames": frames, "changed": changed})
+    temporary = run_dir / f".{RESOLVED_FILE}.tmp"
+    OmegaConf.save(OmegaConf.create(history), temporary)
+    os.replace(temporary, path)
 
 
 @contextmanager
@@ -107,11 +146,14 @@ class Run:
     - :meth:`checkpointed` names what a checkpoint holds (the loss, the optimizer, a replay buffer) and, when
       resuming, restores it, the counters and the random states from the latest checkpoint, and trims the logs
       written after it (every frame is counted once, however often the run was killed); :attr:`finished` says
-      whether the run had already reached its frame budget;
+      whether the run had already done its work: its frame budget collected and every update of it taken;
     - :meth:`batches` iterates the collector, counting frames, within safe stops: a SIGINT or SIGTERM lets the
-      current update finish (:attr:`stop_requested` tells the update loop to stop early) and ends the iteration
-      after the batch is logged; a batch being collected when the signal came is dropped, not counted. A batch
-      with a non-finite reward or cost is refused there, before it reaches a loss;
+      current update finish and ends the iteration after the batch is logged; a batch being collected when the
+      signal came is dropped, not counted. A batch with a non-finite reward or cost is refused there, before it
+      reaches a loss;
+    - :meth:`updates_due` paces a batch's updates: it stops at a stop request, and the updates left are owed,
+      checkpointed and taken first when the run resumes (at the end of the budget, on an empty batch), so a stop
+      anywhere leaves an interrupted run that resuming completes;
     - :meth:`log_batch`, :meth:`evaluate_if_due`, :meth:`checkpoint_if_due` after each batch (the schedules are
       multiples of ``eval.interval_frames`` and ``checkpoint.interval_frames``, so a resumed run may change them);
     - :meth:`finish`: a last checkpoint and a last evaluation (unless already done at this frame), the summary.
@@ -121,7 +163,7 @@ class Run:
         config = settings.config
         self.settings, self.config, self.directory, self.resumed = settings, config, directory, resumed
         self.device = select_device(config.device)
-        self.frames, self.updates = 0, 0
+        self.frames, self.updates, self.updates_owed = 0, 0, 0
         self.checkpointer = Checkpointer(directory, keep=config.checkpoint.keep)
         self.evaluation: dict[str, float] = {}
         self.interrupted = False
@@ -131,8 +173,11 @@ class Run:
         self._progress: ProgressBar | None = None
         self._clock: TrainingClock | None = None
         self._batch_start = 0
-        self._saved_at: int | None = None
-        self._evaluated_at: int | None = None
+        self._batch_dropped = False
+        # (frames, updates) of the last checkpoint and evaluation: the owed updates of a resume change the policy
+        # at the same frame count.
+        self._saved_at: tuple[int, int] | None = None
+        self._evaluated_at: tuple[int, int] | None = None
 
     @classmethod
     def start(cls, config: DictConfig, overrides: Sequence[str], recipe: str) -> Run:
@@ -140,9 +185,11 @@ class Run:
         prepare or find the run directory, resolve the settings and seed the process."""
         accepted = RECIPES[recipe]
         if not config.resume:
-            validate_config(config, accepted)
+            validate_config(config, accepted, overrides)
         config, directory, resumed = prepare_run(config, overrides)
-        validate_config(config, accepted)
+        validate_config(config, accepted, overrides)
+        if resumed:
+            store_config(config, directory)
         configure_cpu_allocator()
         if config.threads is not None:
             torch.set_num_threads(config.threads)
@@ -162,8 +209,9 @@ class Run:
 
     @property
     def finished(self) -> bool:
-        """Whether the run has collected its frame budget (a resumed run that had finished: nothing to do)."""
-        return self.frames_left <= 0
+        """Whether the run has collected its frame budget and taken every update of it (a resumed run that had
+        finished: nothing to do)."""
+        return self.frames_left <= 0 and not self.updates_owed
 
     @property
     def summary(self) -> dict[str, float]:
@@ -182,10 +230,12 @@ class Run:
         and ``replay_buffer``; restored from the latest checkpoint when the run resumes."""
         self._state, self._replay_buffer = modules, replay_buffer
         if not self.resumed:
+            self._record_settings()
             return
         if self.checkpointer.latest() is None:
             # Killed before its first checkpoint: it starts again from frame 0, without the rows it had logged.
             trim_logs(self.directory, 0)
+            self._record_settings()
             return
         state = self.checkpointer.load(replay_buffer)
         try:
@@ -199,22 +249,38 @@ class Run:
         restore_rng_state(state["rng"])
         counters = state["counters"]
         self.frames, self.updates = counters["frames"], counters["updates"]
+        self.updates_owed = counters.get("updates_owed", 0)  # absent from checkpoints written before it
         self.evaluation = state.get("evaluation", {})
-        self._saved_at = self._evaluated_at = self.frames
+        self._saved_at = self._evaluated_at = self._counts
         trim_logs(self.directory, self.frames)
+        self._record_settings()
         if self.finished:
             print(f"{self.directory} has finished its {self.frames} frames: nothing to do.", flush=True)
+
+    def _record_settings(self) -> None:
+        resolved = self.settings.resolved()
+        record_resolved(self.directory, resolved, self.frames)
+        self.logger.log_hparams({key: _hparam(value) for key, value in resolved.items()})
 
     def save(self) -> None:
         state = {
             "agent": {name: module.state_dict() for name, module in self._state.items()},
             "rng": rng_state(),
-            "counters": {"frames": self.frames, "updates": self.updates},
+            "counters": {"frames": self.frames, "updates": self.updates, "updates_owed": self.updates_owed},
             "evaluation": dict(self.evaluation),
             "config": OmegaConf.to_container(self.config),
         }
         self.checkpointer.save(state, self.frames, self._replay_buffer)
-        self._saved_at = self.frames
+        self._saved_at = self._counts
+
+    @property
+    def batch_frames(self) -> int:
+        """The frames the last batch of :meth:`batches` added (0 for the one that carries only owed updates)."""
+        return self.frames - self._batch_start
+
+    @property
+    def _counts(self) -> tuple[int, int]:
+        return self.frames, self.updates
 
     def _due(self, interval: int) -> bool:
         """Whether the last batch crossed a multiple of ``interval`` frames."""
@@ -239,6 +305,10 @@ class Run:
         self._clock = TrainingClock(self.frames, self.updates, warmup)
         try:
             with stop_at_safe_points():
+                if self.updates_owed and self.frames_left <= 0:
+                    # Stopped during the updates of its last batch: no frames are left to collect, only those updates.
+                    self._batch_start = self.frames
+                    yield TensorDict({}, batch_size=[0])
                 for data in collector:
                     if self.stop_requested:  # during collection: the batch is dropped, not counted
                         break
@@ -251,8 +321,24 @@ class Run:
         except KeyboardInterrupt:  # a second signal: stop now
             pass
         finally:
-            self.interrupted = self.frames < self.config.collector.total_frames
+            self.interrupted = not self.finished
             close_quietly(collector, self._progress)
+
+    def drop_batch(self) -> None:
+        """Uncount the last batch (an on-policy batch whose updates a stop cut short, which is not stored): it is not
+        logged, the run stays interrupted and collects its frames again when it resumes."""
+        self.frames = self._batch_start
+        self._batch_dropped = True
+
+    def updates_due(self, count: int) -> Iterator[int]:
+        """Pace the ``count`` updates a batch earns, after any that a stop left owed: yields before each update and
+        counts it in :attr:`updates` when the loop comes back for the next; a stop request ends it, and the updates
+        not taken stay in :attr:`updates_owed` (checkpointed, taken first on resume)."""
+        self.updates_owed += count
+        while self.updates_owed and not self.stop_requested:
+            yield self.updates
+            self.updates += 1
+            self.updates_owed -= 1
 
     def log(self, prefix: str, values: Mapping) -> None:
         log_scalars(self.logger, prefix, values, self.frames)
@@ -262,7 +348,10 @@ class Run:
     ) -> None:
         """Log the batch's episodes, the last update's losses (``out``) and the loss's ``diagnostics`` (both under
         ``loss/``), the rates of the current phase (:class:`~torchrl_scvar.training.common.TrainingClock`) and the
-        update count; refresh the progress bar."""
+        update count; refresh the progress bar. A dropped batch (:meth:`drop_batch`) is not logged."""
+        if self._batch_dropped:
+            self._batch_dropped = False
+            return
         for values in (out, diagnostics):
             if values is not None:
                 self.log("loss", values.detach())
@@ -272,7 +361,7 @@ class Run:
         self.log("train", {**rates, "updates": self.updates})
         kappa = diagnostics.get("kappa", None) if diagnostics is not None else None
         self._progress.update(
-            data.numel(),
+            self.batch_frames,
             self._clock.phase(self.frames),
             rates,
             reward=statistics.get("episode_reward"),
@@ -285,7 +374,7 @@ class Run:
         seed = self.config.seed + 10_000 + self.frames
         self.evaluation = evaluate(self.settings, policy, self.config.eval.episodes, seed)
         self.log("eval", self.evaluation)
-        self._evaluated_at = self.frames
+        self._evaluated_at = self._counts
         return self.evaluation
 
     def evaluate_if_due(self, policy) -> None:
@@ -294,13 +383,26 @@ class Run:
 
     def finish(self, policy) -> dict[str, float]:
         """The final policy evaluated and checkpointed (unless already done at this frame); the summary."""
-        if self._evaluated_at != self.frames:
+        if self._evaluated_at != self._counts:
             self.evaluate(policy)
-        if self._saved_at != self.frames:
+        if self._saved_at != self._counts:
             self.save()
         close_logger(self._logger)
+        self._write_status()
         print(f"{'stopped' if self.interrupted else 'finished'} at {self.frames} frames: {self.directory}", flush=True)
         return self.summary
+
+    def _write_status(self) -> None:
+        """``status.json``: the summary and the updates owed, written atomically at the end of each process; a run
+        is complete when it says ``"interrupted": 0``."""
+        temporary = self.directory / f".{STATUS_FILE}.tmp"
+        temporary.write_text(json.dumps({**self.summary, "updates_owed": self.updates_owed}, indent=2) + "\n")
+        os.replace(temporary, self.directory / STATUS_FILE)
+
+
+def _hparam(value):
+    """A value the loggers' hyperparameter tables take (TensorBoard's: numbers, strings and booleans)."""
+    return value if isinstance(value, (bool, int, float, str)) else str(value)
 
 
 def close_logger(logger) -> None:
