@@ -37,6 +37,17 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
+from benchmarks.readme import replace_block
+from benchmarks.scores import (
+    LAST_EVALUATIONS,
+    cell_scores,
+    interval_estimates,
+    probability_of_improvement,
+    within_limit,
+)
+from torchrl_scvar.envs import ENVS
 from torchrl_scvar.training.plot import run_label
 from torchrl_scvar.training.run import STATUS_FILE
 
@@ -49,11 +60,27 @@ KEPT_LOGS = (
     "eval/episode_reward",
     "eval/episode_cost",
     "eval/violation_rate",
+    "eval/episode_length",
+    "eval/fall_rate",
+    "eval/seconds",
+    "eval_stochastic/episode_reward",
+    "eval_stochastic/episode_cost",
+    "eval_stochastic/episode_length",
+    "eval_stochastic/fall_rate",
     "train/episode_cost",
+    "train/episode_reward",
+    "train/episodes",
     "train/fps",
     "loss/risk",
     "loss/kappa",
 )
+# What the paper says of each task (its Fig. 4 text; it gives curves, not numbers).
+PAPER_CLAIMS = {
+    "HopperVelocity": "GMM-SSAC (alpha 0.1, 0.5) consistently reduces safety violations after 750k steps while "
+    "achieving comparable or superior reward relative to the off-policy baselines (3M steps, Fig. 4)",
+    "AntVelocity": "SCVaR adapts to the intrinsic reward-cost coupling, achieving balanced performance (Fig. 4)",
+    "SafetyCarCircle1": "GMM-SSAC (alpha 0.1, 0.5) consistently reduces safety violations after 750k steps (Fig. 4)",
+}
 
 
 @dataclass(frozen=True)
@@ -183,11 +210,9 @@ def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
             target.parent.mkdir(parents=True, exist_ok=True)
             target.write_text(source.read_text())
     (out / "config.yaml").write_text((run_dir / "config.yaml").read_text())
-    evaluation = {
-        name: _read_csv(run_dir / CSV_LOGS / f"eval/{name}.csv") for name in ("episode_reward", "episode_cost")
-    }
     fps = _read_csv(run_dir / CSV_LOGS / "train/fps.csv")
     wall_seconds, wall_complete = wall_time(run_dir)
+    scores = cell_scores(out, cell.frames, ENVS[cell.env].cost_limit)
     summary = {
         "cell": cell.name,
         "env": cell.env,
@@ -195,8 +220,10 @@ def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
         "label": cell.label or cell.algorithm,
         "seed": cell.seed,
         "frames": cell.frames,
-        "final_test_return": evaluation["episode_reward"][-1][1],
-        "final_test_cost": evaluation["episode_cost"][-1][1],
+        "final_test_return": scores["test_return"],
+        "final_test_cost": scores["test_cost"],
+        **scores,
+        "eval_seconds": sum(seconds for _, seconds in _read_csv(run_dir / CSV_LOGS / "eval/seconds.csv")),
         "wall_seconds": wall_seconds,
         "wall_seconds_complete": wall_complete,
         "train_fps": fps[-1][1] if fps else None,
@@ -371,22 +398,26 @@ ANCHORS = {
 }
 
 
-def reading(rows: list[dict], limit: float, results: Path) -> list[str]:
-    """What one env's finished cells say, in words: each algorithm's final test cost against the limit, what its
-    dual saw at the end (the critic's risk estimate against d, and kappa), and what the seeds do not allow yet."""
+def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
+    """What one env's finished cells say, in words: each row's test and training costs against the limit (IQMs,
+    :func:`row_statistics`), what its dual saw at the end (the critic's risk estimate against d, and kappa), and
+    what the seeds do not allow yet."""
     from omegaconf import OmegaConf
 
     from torchrl_scvar.training.plot import read_scalar, threshold_of
 
     out = ["What these cells say:", ""]
-    for label in sorted({s["label"] for s in rows}):
-        group = [s for s in rows if s["label"] == label]
-        cost = statistics.mean(s["final_test_cost"] for s in group)
-        side = "over" if cost > limit else "within"
+    for label, row in by_row.items():
+        group, estimates = row["group"], row["estimates"]
+        cost = estimates["test_cost"][0]
+        side = "over" if cost > limit else "under"
         line = (
-            f"- {label}: final test cost {cost:.1f}, {side} the limit D = {limit:g}, at a final test return of "
-            f"{statistics.mean(s['final_test_return'] for s in group):.1f} ({len(group)} seed(s))."
+            f"- {label}: test cost IQM {cost:.1f}, {side} the limit D = {limit:g}, at a test return IQM of "
+            f"{estimates['test_return'][0]:.1f} ({len(group)} seed(s))"
         )
+        if "train_cost" in estimates:
+            line += f"; its training episodes cost {estimates['train_cost'][0]:.1f} over the last quarter"
+        line += "."
         risks = [_last_tenth(read_scalar(results / s["cell"], "loss/risk")) for s in group]
         kappas = [_last_tenth(read_scalar(results / s["cell"], "loss/kappa")) for s in group]
         if all(r is not None for r in risks + kappas):
@@ -407,10 +438,10 @@ def reading(rows: list[dict], limit: float, results: Path) -> list[str]:
                 )
             line += "."
         out.append(line)
-    if min(Counter(s["label"] for s in rows).values()) < 3:
+    if min(len(row["group"]) for row in by_row.values()) < 5:
         out.append(
-            "- Fewer than 3 seeds for some algorithm: no ranking is claimed, and one final evaluation (5 "
-            "deterministic episodes) swings widely from one evaluation to the next (see the curves)."
+            "- Fewer than 5 seeds for some row: its intervals are wide (a 3-seed bootstrap has 10 distinct "
+            "resamples), so a row whose interval straddles D is not called within it."
         )
     return out
 
@@ -517,11 +548,123 @@ def critic_section(results: Path) -> list[str]:
     return [*lines, ""]
 
 
-def report(results: Path, docs: Path) -> Path:
-    """``docs/results.md`` and its figures, from the finished cells under ``results`` alone."""
-    from torchrl_scvar.envs import ENVS
+def _interval(estimate: tuple[float, float, float] | None, digits: int = 1) -> str:
+    if estimate is None:
+        return "-"
+    point, low, high = estimate
+    return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
+
+def row_statistics(rows: list[dict], results: Path, limit: float) -> dict[str, dict]:
+    """Per row (label): its cells' scores (:func:`benchmarks.scores.cell_scores`, from the committed files) and the
+    IQM with its 95% interval of each score that every seed has."""
+    out = {}
+    for label in sorted({s["label"] for s in rows}):
+        group = [s for s in rows if s["label"] == label]
+        scores = [cell_scores(results / s["cell"], s["frames"], limit) for s in group]
+        values = {
+            name: np.array([score[name] for score in scores])
+            for name in scores[0]
+            if name != "protocol" and all(score[name] is not None for score in scores)
+        }
+        estimates = {name: interval_estimates({label: v})[label] for name, v in values.items()}
+        protocols = {score["protocol"] for score in scores}
+        out[label] = {"group": group, "values": values, "estimates": estimates, "protocol": "/".join(sorted(protocols))}
+    return out
+
+
+def verdict(statistics_by_row: dict[str, dict], limit: float) -> list[str]:
+    """Which rows are within D by the rule, which earns most among them, and how likely it is to improve on each
+    other row's test return."""
+    within = [label for label, row in statistics_by_row.items() if within_limit(row["estimates"]["test_cost"], limit)]
+    lines = [
+        f"Within D by the rule (the upper end of the test-cost interval at most D = {limit:g}): "
+        + (", ".join(within) if within else "no row")
+        + "."
+    ]
+    if within:
+        best = max(within, key=lambda label: statistics_by_row[label]["estimates"]["test_return"][0])
+        best_return = _interval(statistics_by_row[best]["estimates"]["test_return"])
+        lines[0] += f" Among them {best} earns most (test return IQM {best_return})."
+        lines += [
+            "",
+            f"| {best} improves on | P(higher test return) [95% CI] |",
+            "|---|---|",
+        ]
+        mine = statistics_by_row[best]["values"]["test_return"]
+        for label, row in statistics_by_row.items():
+            if label != best:
+                estimate = probability_of_improvement(mine, row["values"]["test_return"])
+                lines.append(f"| {label} | {_interval(estimate, 2)} |")
+    return lines
+
+
+def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], out: Path) -> Path:
+    """One panel per env: each seed's final test return against its test cost (small dots), each row's IQM with
+    its 95% intervals on both axes, and the cost limit D (dashed)."""
+    from torchrl_scvar.training.plot import pyplot, save_figure
+
+    plt = pyplot()
+    figure, axes = plt.subplots(1, len(statistics_by_env), figsize=(6.5 * len(statistics_by_env), 5), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for axis, (env, (by_row, limit)) in zip(axes[0], statistics_by_env.items(), strict=True):
+        for index, (label, row) in enumerate(by_row.items()):
+            colour = colours(index % 10)
+            values, estimates = row["values"], row["estimates"]
+            axis.scatter(values["test_cost"], values["test_return"], s=14, color=colour, alpha=0.5)
+            (cost, cost_low, cost_high), (ret, ret_low, ret_high) = estimates["test_cost"], estimates["test_return"]
+            axis.errorbar(
+                cost,
+                ret,
+                xerr=[[cost - cost_low], [cost_high - cost]],
+                yerr=[[ret - ret_low], [ret_high - ret]],
+                fmt="o",
+                color=colour,
+                capsize=3,
+                label=f"{label} ({len(values['test_cost'])} seeds)",
+            )
+        axis.axvline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
+        axis.set_xscale("symlog", linthresh=max(limit, 1.0))
+        axis.set_xlim(left=-1)
+        axis.set(
+            title=f"{env}: final test return against test cost",
+            xlabel="test episode cost (symlog: linear up to D)",
+            ylabel="test return",
+        )
+        axis.legend(fontsize=8, loc="best")
+    return save_figure(figure, out / "results_return_cost.png")
+
+
+README_BLOCK = "paper_runs results"
+
+
+def readme_table(by_env: dict[str, tuple[dict, float]]) -> list[str]:
+    """The README's table of the grid: per env and row the IQMs and intervals of docs/results.md, and the
+    verdict's first line."""
+    lines = ["Generated by `python -m benchmarks.paper_runs report` (IQM [95% CI] over seeds; docs/results.md):", ""]
+    for env, (by_row, limit) in by_env.items():
+        lines += [
+            f"**{env}**, D = {limit:g}:",
+            "",
+            "| algorithm | seeds | protocol | test return | test cost | training episodes' cost, last quarter |"
+            " within D |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for label, row in by_row.items():
+            estimates = row["estimates"]
+            lines.append(
+                f"| {label} | {len(row['group'])} | {row['protocol']} | {_interval(estimates['test_return'])} "
+                f"| {_interval(estimates['test_cost'])} | {_interval(estimates.get('train_cost'))} "
+                f"| {'yes' if within_limit(estimates['test_cost'], limit) else 'no'} |"
+            )
+        lines += ["", verdict(by_row, limit)[0], ""]
+    return lines[:-1]
+
+
+def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
+    """``docs/results.md`` and its figures, from the finished cells under ``results`` alone; with ``readme``, its
+    table of the grid too (:func:`readme_table`)."""
     from torchrl_scvar.training.plot import main as plot_main
-    from torchrl_scvar.training.plot import read_scalar
 
     summaries = [json.loads(p.read_text()) for p in sorted(results.glob("*/summary.json"))]
     lines = [
@@ -529,37 +672,55 @@ def report(results: Path, docs: Path) -> Path:
         "",
         "Generated by `python -m benchmarks.paper_runs report` from the finished cells under `results/paper/`",
         "(never edited by hand). Every cell: the SAC recipe with the paper's Table 1 settings, one intra-op thread,",
-        "on this project's 2-core CPU machine; test episodes are deterministic (5 per evaluation).",
+        "on this project's 2-core CPU machine.",
+        "",
+        "The protocol (`benchmarks/scores.py`): a cell's final test return and cost are the mean of its last "
+        f"{LAST_EVALUATIONS}",
+        "evaluations (10 deterministic episodes each); the training policy (stochastic) is evaluated on the same",
+        "seeds; the training episodes' cost and return are taken over the last quarter of the run; the fall rate is",
+        "the share of test episodes that terminated before the time limit (a fall ends an episode's cost). Across",
+        "seeds each row shows the IQM and its 95% stratified-bootstrap interval (rliable). A row is within D when the",
+        "upper end of its test-cost interval is at most D. Rows marked `old` ran before this protocol: 5 episodes",
+        "per evaluation, no stochastic evaluation and no fall rate (their last 3 evaluations and training cost are",
+        "shown); the grid of the next round replaces them.",
         "",
     ]
     pending = [cell.name for cell in GRID.cells if not (results / cell.name / "summary.json").is_file()]
+    by_env = {}
     for env in sorted({s["env"] for s in summaries}):
         rows = [s for s in summaries if s["env"] == env]
         limit = ENVS[env].cost_limit
+        by_row = row_statistics(rows, results, limit)
+        by_env[env] = (by_row, limit)
         lines += [f"## {env} ({rows[0]['frames'] // 1000}k frames per run, cost limit D = {limit:g})", ""]
-        lines += [f"Anchor, another budget: {ANCHORS[env]}." if env in ANCHORS else "", ""]
+        if env in PAPER_CLAIMS:
+            lines += [f"The paper: {PAPER_CLAIMS[env]}.", ""]
+        if env in ANCHORS:
+            lines += [f"Anchor, another budget: {ANCHORS[env]}.", ""]
         lines += [
-            "| algorithm | seeds | final test return (mean, min-max) | final test cost (mean, min-max) | runs over D |"
-            " evaluations over D (all seeds) | train frames/s | wall hours per run |",
-            "|---|---|---|---|---|---|---|---|",
+            "| algorithm | seeds | protocol | test return | test cost | training policy's test cost |"
+            " training episodes' cost, last quarter | fall rate | evaluations over D | within D |"
+            " train frames/s | wall hours per run |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for label in sorted({s["label"] for s in rows}):
-            group = [s for s in rows if s["label"] == label]
-            returns = [s["final_test_return"] for s in group]
-            costs = [s["final_test_cost"] for s in group]
+        for label, row in by_row.items():
+            group, estimates = row["group"], row["estimates"]
             fps = [s["train_fps"] for s in group if s["train_fps"]]
-            evaluations = [cost for s in group for cost in read_scalar(results / s["cell"], "eval/episode_cost")[1]]
+            fall = estimates.get("fall_rate")
             lines.append(
-                f"| {label} | {len(group)} | {statistics.mean(returns):.1f} ({min(returns):.1f}-{max(returns):.1f}) "
-                f"| {statistics.mean(costs):.1f} ({min(costs):.1f}-{max(costs):.1f}) "
-                f"| {sum(c > limit for c in costs)}/{len(costs)} "
-                f"| {sum(c > limit for c in evaluations)}/{len(evaluations)} "
+                f"| {label} | {len(group)} | {row['protocol']} | {_interval(estimates['test_return'])} "
+                f"| {_interval(estimates['test_cost'])} | {_interval(estimates.get('stochastic_test_cost'))} "
+                f"| {_interval(estimates.get('train_cost'))} | {_interval(fall, 2)} "
+                f"| {100 * statistics.mean(row['values']['evaluations_over_limit']):.0f}% "
+                f"| {'yes' if within_limit(estimates['test_cost'], limit) else 'no'} "
                 f"| {f'{statistics.mean(fps):.1f}' if fps else '-'} | {_wall_hours(group)} |"
             )
-        lines += ["", *reading(rows, limit, results), *longer_budget(rows), ""]
+        lines += ["", *verdict(by_row, limit), "", *reading(by_row, limit, results), *longer_budget(rows), ""]
     if summaries:
         images = docs.parent / "images"
         images.mkdir(parents=True, exist_ok=True)
+        scatter = plot_return_against_cost(by_env, images)
+        lines += [f"![return against cost](images/{scatter.name})", ""]
         for path in plot_main([str(p.parent) for p in sorted(results.glob("*/summary.json"))] + ["--out", str(images)]):
             if path.name in ("curves.png", "training_cost_phases.png", "dual.png"):
                 target = images / f"results_{path.name}"
@@ -574,6 +735,8 @@ def report(results: Path, docs: Path) -> Path:
     ]
     docs.parent.mkdir(parents=True, exist_ok=True)
     docs.write_text("\n".join(lines))
+    if readme is not None and by_env:
+        replace_block(readme, README_BLOCK, readme_table(by_env))
     return docs
 
 
@@ -589,6 +752,7 @@ def main(argv=None) -> None:
     parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
     parser.add_argument("--results", type=Path, default=COMMITTED)
     parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results.md")
+    parser.add_argument("--readme", type=Path, default=ROOT / "README.md", help="whose grid table the report rewrites")
     args = parser.parse_args(argv)
     cells = GRID.select(args.cells)
     if args.action == "status":
@@ -606,7 +770,7 @@ def main(argv=None) -> None:
         else:
             run_local(pending, args.runs, args.results, args.parallel, args.stop_after)
     else:
-        print(report(args.results, args.docs))
+        print(report(args.results, args.docs, args.readme))
 
 
 if __name__ == "__main__":

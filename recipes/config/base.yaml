@@ -54,7 +54,7 @@ collector:
 
 eval:
   interval_frames: 10000
-  episodes: 5
+  episodes: 10             # per policy: the deterministic test policy and the stochastic training policy
 
 checkpoint:
   interval_frames: 50000

@@ -8,18 +8,21 @@ from pathlib import Path
 import pytest
 
 import benchmarks.paper_runs as paper_runs
-from tests.training.helpers import TOY
+from benchmarks import readme
+from tests.training.helpers import toy_command_line
 
-TOY_OPTIONS = tuple(o for o in TOY["sac_scvar"] if not o.startswith(("env=", "collector.total_frames=")))
+
+def toy_options(algorithm):
+    # A cell's options go to the recipe's command line, which refuses those its preset does not read.
+    options = toy_command_line("sac_scvar", algorithm)
+    return tuple(o for o in options if not o.startswith(("env=", "collector.total_frames=")))
 
 
 def toy_grid():
-    # A cell's options go to the recipe's command line, which refuses those its preset does not read.
-    scalar_options = tuple(o for o in TOY_OPTIONS if not o.startswith("loss.num_samples="))
     return paper_runs.Grid(
-        (
-            paper_runs.Cell("RiskToy", "sac_lag", 0, 256, scalar_options),
-            paper_runs.Cell("RiskToy", "gmm_ssac", 0, 256, TOY_OPTIONS),
+        tuple(
+            paper_runs.Cell("RiskToy", algorithm, 0, 256, toy_options(algorithm))
+            for algorithm in ("sac_lag", "gmm_ssac")
         )
     )
 
@@ -56,7 +59,10 @@ def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_s
 def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(paper_runs, "GRID", toy_grid())
     paths = ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
-    paths += ["--docs", str(tmp_path / "docs" / "results.md")]
+    paths += ["--docs", str(tmp_path / "docs" / "results.md"), "--readme", str(tmp_path / "README.md")]
+    (tmp_path / "README.md").write_text(
+        "intro\n" + "\nold table\n".join(readme.markers(paper_runs.README_BLOCK)) + "\n"
+    )
     paper_runs.main(["run", "--parallel", "2", "--stop-after", "0.05", *paths])  # stopped early: partial
     capsys.readouterr()
     paper_runs.main(["status", *paths])
@@ -77,7 +83,11 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     shutil.rmtree(tmp_path / "runs")  # the report reads the committed results alone
     paper_runs.main(["report", *paths])
     text = (tmp_path / "docs" / "results.md").read_text()
-    assert "| gmm_ssac | 1 |" in text and "| sac_lag | 1 |" in text
+    assert "| gmm_ssac | 1 | current |" in text and "| sac_lag | 1 | current |" in text
+    assert "| gmm_ssac | 1 | current |" in (tmp_path / "README.md").read_text()  # the README's table is the report's
+    assert (tmp_path / "docs" / "images" / "results_return_cost.png").is_file()
+    summary = json.loads((tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k" / "summary.json").read_text())
+    assert summary["protocol"] == "current" and 0 <= summary["fall_rate"] <= 1 and summary["eval_seconds"] > 0
     assert (tmp_path / "docs" / "images" / "results_curves.png").is_file()
     assert (tmp_path / "docs" / "images" / "results_dual.png").is_file()
     assert "- gmm_ssac: " in text and "its dual saw a risk estimate of" in text
@@ -90,7 +100,7 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
 
     _, costs = read_scalar(tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k", "eval/episode_cost")
     row = next(line for line in text.splitlines() if line.startswith("| gmm_ssac | 1 |"))
-    assert len(costs) >= 2 and f"| {(costs > ENVS['RiskToy'].cost_limit).sum()}/{len(costs)} |" in row
+    assert len(costs) >= 2 and f"| {100 * (costs > ENVS['RiskToy'].cost_limit).mean():.0f}% |" in row
 
 
 def test_a_stop_sends_one_sigterm_so_the_cell_reaches_its_safe_point(tmp_path, monkeypatch, capsys):

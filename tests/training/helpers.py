@@ -30,6 +30,15 @@ TOY = {
 }
 
 
+def toy_command_line(recipe="sac_scvar", algorithm="gmm_ssac"):
+    """The toy overrides a command line of ``algorithm`` may pass: the recipe refuses options its preset does not
+    read, so a preset without a GMM critic gets no ``loss.num_samples``."""
+    from torchrl_scvar.objectives import ALGORITHMS, PPO_ALGORITHMS
+
+    gmm = {**ALGORITHMS, **PPO_ALGORITHMS}[algorithm].cost_critic == "gmm"
+    return [o for o in TOY[recipe] if gmm or not o.startswith("loss.num_samples=")]
+
+
 def toy_config(run_dir, *overrides, recipe="sac_scvar"):
     """The recipe's configuration as Hydra composes it, with the toy overrides."""
     return compose_config(recipe, [*TOY[recipe], f"run_dir={run_dir}", *overrides])

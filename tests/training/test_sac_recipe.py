@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from recipes.sac_scvar import train as run
-from tests.training.helpers import RECIPES, TOY, toy_config
+from tests.training.helpers import RECIPES, toy_command_line, toy_config
 from torchrl_scvar.objectives import ALGORITHMS
 from torchrl_scvar.training.config import ConfigError
 from torchrl_scvar.training.plot import read_scalar
@@ -163,7 +163,9 @@ def test_bad_configuration_fails_before_any_work(tmp_path, overrides, expected):
 
 
 def recipe_command(run_dir, *overrides):
-    return [sys.executable, str(RECIPES / "sac_scvar.py"), *TOY["sac_scvar"], f"run_dir={run_dir}", *overrides]
+    algorithm = next((o.split("=", 1)[1] for o in overrides if o.startswith("algorithm=")), "gmm_ssac")
+    toy = toy_command_line("sac_scvar", algorithm)
+    return [sys.executable, str(RECIPES / "sac_scvar.py"), *toy, f"run_dir={run_dir}", *overrides]
 
 
 @pytest.mark.slow

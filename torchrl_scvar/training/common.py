@@ -68,27 +68,36 @@ def _take(next_data: TensorDictBase, index: torch.Tensor) -> TensorDictBase:
     return flat[rows, index.reshape(-1)]
 
 
-def evaluate(settings, policy, episodes: int, seed: int) -> dict[str, float]:
-    """Deterministic test episodes on a fresh env: mean episode reward and cost, and the cost-limit violation rate
-    (``settings``: the run's :class:`~torchrl_scvar.training.config.Settings`, for its horizon and cost limit). The
-    batched RiskToy env runs all episodes at once; other envs run them one after another."""
+def evaluate(
+    settings, policy, episodes: int, seed: int, exploration: ExplorationType = ExplorationType.DETERMINISTIC
+) -> dict[str, float]:
+    """Test episodes on a fresh env, the policy acting as ``exploration`` says (deterministic: the test policy;
+    random: the training policy): mean episode reward, cost and length, the cost-limit violation rate, and the fall
+    rate, the share of episodes that terminated before the time limit (a fall ends the episode's cost, so an agent
+    can look safe by falling). ``settings``: the run's :class:`~torchrl_scvar.training.config.Settings`, for its
+    horizon and cost limit. The batched toy envs run all episodes at once; other envs one after another."""
     config, horizon, cost_limit = settings.config, settings.horizon, settings.cost_limit
     batched = settings.env.family == "toy"
     env = make_env(config["env"], seed=seed, device=config["env_device"], num_envs=episodes if batched else 1)
-    ends = []
-    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+    ends, lengths = [], []
+    with torch.no_grad(), set_exploration_type(exploration):
         for _ in range(1 if batched else episodes):
             data = env.rollout(horizon, policy, break_when_any_done=not batched, break_when_all_done=batched)
             if not batched:
                 data = data.unsqueeze(0)
-            ends.append(_take(data.get("next"), data.get(("next", "done"))[..., 0].float().argmax(-1)))
+            end = data.get(("next", "done"))[..., 0].float().argmax(-1)
+            ends.append(_take(data.get("next"), end))
+            lengths.append(end.reshape(-1) + 1)
     env.close()
-    last = torch.cat(ends)
+    last, length = torch.cat(ends), torch.cat(lengths).float()
     cost = last.get("episode_cost")
+    fell = last.get("terminated").reshape(-1) & (length < horizon)
     return {
         "episode_reward": last.get("episode_reward").mean().item(),
         "episode_cost": cost.mean().item(),
         "violation_rate": (cost > cost_limit).float().mean().item(),
+        "episode_length": length.mean().item(),
+        "fall_rate": fell.float().mean().item(),
     }
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
+from torchrl.envs.utils import ExplorationType
 
 from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError, restore_rng_state, rng_state
 from torchrl_scvar.training.common import (
@@ -370,10 +371,17 @@ class Run:
         )
 
     def evaluate(self, policy) -> dict[str, float]:
-        """Deterministic test episodes of ``policy`` (``eval.episodes``), logged under ``eval/``."""
-        seed = self.config.seed + 10_000 + self.frames
-        self.evaluation = evaluate(self.settings, policy, self.config.eval.episodes, seed)
-        self.log("eval", self.evaluation)
+        """``eval.episodes`` test episodes of ``policy`` acting deterministically (the test policy, logged under
+        ``eval/``) and as it trains (stochastic, under ``eval_stochastic/``), on the same env seeds; the wall time
+        of both under ``eval/seconds`` (its share of the run). The summary holds the deterministic ones and the
+        stochastic ones prefixed ``stochastic_``."""
+        seed, episodes = self.config.seed + 10_000 + self.frames, self.config.eval.episodes
+        started = time.perf_counter()
+        test = evaluate(self.settings, policy, episodes, seed)
+        training = evaluate(self.settings, policy, episodes, seed, ExplorationType.RANDOM)
+        self.log("eval", {**test, "seconds": time.perf_counter() - started})
+        self.log("eval_stochastic", training)
+        self.evaluation = {**test, **{f"stochastic_{key}": value for key, value in training.items()}}
         self._evaluated_at = self._counts
         return self.evaluation
 
