@@ -55,6 +55,7 @@ FIXED_PRESET = "gmm_ssac_plus (ours)"
 # (label, preset, extra overrides, toys it runs on: None for all); the first four are the proof's, the others context.
 VARIANTS = (
     (FIXED_PRESET, "gmm_ssac_plus", (), None),
+    ("gmm_ssac_measured (ours)", "gmm_ssac_measured", (), None),
     ("sac_lag", "sac_lag", (), None),
     ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",), None),
     ("gmm_ssac (paper)", "gmm_ssac", (), None),
@@ -72,7 +73,7 @@ VARIANTS = (
         ("RiskToySpread",),
     ),
 )
-PROOF = tuple(variant[0] for variant in VARIANTS[:4])
+PROOF = (FIXED_PRESET, *(variant[0] for variant in VARIANTS[2:5]))
 # The law of the discounted cost return at the decisive (state, action) pairs, for the mixture tables.
 TRUTH = {
     "RiskToy": "shortcut: {0: 0.9, 1.2375: 0.1}; safe: {0.7726: 1}",

@@ -56,6 +56,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
     )
     for data in run.batches(collector):
         replay_buffer.extend(data.reshape(-1))
+        loss.observe_episodes(data, run.frames)  # a measured multiplier's window of training episode costs
         # As TorchRL's SAC: updates from the batch that reaches init_random_frames on, utd_ratio per new frame.
         new = run.batch_frames
         earned = max(1, round(config.optim.utd_ratio * new)) if new and run.frames >= warmup else 0

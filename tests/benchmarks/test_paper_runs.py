@@ -42,7 +42,8 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
 
     for cell in paper_runs.GRID.cells:
         alpha = next((float(o.split("=")[1]) for o in cell.options if o.startswith("loss.alpha=")), None)
-        assert cell.label == run_label(cell.algorithm, alpha)
+        signal = next((o.split("=")[1] for o in cell.options if o.startswith("loss.dual_signal=")), None)
+        assert cell.label == run_label(cell.algorithm, alpha, signal)
 
 
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):

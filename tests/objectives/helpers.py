@@ -60,5 +60,5 @@ def make_loss(algorithm, hidden=(16, 16), threshold=1.0, seed=0, **kwargs):
         action_dim=ACTION_DIM,
         threshold=threshold,
         options=options,
-        **rest,
+        **{"cost_limit": 25.0, **rest},  # D, for the presets whose multiplier reads measured episode costs
     )

@@ -31,7 +31,10 @@ def make_loss(algorithm, seed=0, **kwargs):
     torch.manual_seed(seed)
     env = make_env("RiskToy")
     actor = make_actor(16, env.action_spec_unbatched, (16,), return_log_prob=True)
+    # dual_signal here is SafePPOLoss's (states, initial, episode_cost), not the SAC presets' option.
+    ppo_signal = {key: kwargs.pop(key) for key in ("dual_signal",) if key in kwargs}
     options, rest = split_options({"hidden": (16,), "num_samples": 32, "loc_range": (0.0, 1.3), **kwargs})
+    rest.update(ppo_signal)
     rest = {"threshold": 0.95, **rest}
     return make_safe_ppo_loss(algorithm, actor, make_value(16, (16,)), observation_dim=16, options=options, **rest)
 

@@ -55,7 +55,9 @@ def test_every_preset_produces_every_loss_and_diagnostic(algorithm):
     assert set(diagnostics.keys()) == set(loss.constraint.diagnostic_keys)
     assert {"risk", "kappa"} <= set(diagnostics.keys())
     for key in diagnostics.keys():
-        assert torch.isfinite(diagnostics[key]).all(), key
+        # A measured multiplier with no finished episode yet logs its measurement as NaN: none was made.
+        unmeasured = key.startswith("measured_") and diagnostics.get("measured_episodes", 1) == 0
+        assert torch.isfinite(diagnostics[key]).all() or unmeasured, key
     if ALGORITHMS[algorithm].cost_critic == "gmm":
         out = diagnostics
         assert out["cost_weight_mean"].shape == (4,) and out["cost_weight_mean"].sum().item() == pytest.approx(

@@ -221,6 +221,11 @@ def test_a_budget_that_ends_inside_the_warmup_is_refused_before_work(tmp_path):
         (["algorithm=gmm_ssac_plus", "loss.augmented_scale=5"], "loss.augmented_scale: no effect for algorithm=gmm_"),
         (["algorithm=cal", "loss.weight_floor=0.1"], "loss.weight_floor: no effect for algorithm=cal"),
         (["algorithm=ppo_lag"], "algorithm='ppo_lag' is a preset of recipes/ppo_scvar.py: run it there"),
+        (["algorithm=sac_lag", "loss.dual_signal=episode_risk"], "loss.dual_signal: no effect for algorithm=sac_lag"),
+        (["algorithm=sac_lag", "loss.dual_window=5"], "loss.dual_window: no effect for algorithm=sac_lag (it is a"),
+        (["loss.dual_signal=episode_costs"], "loss.dual_signal='episode_costs' is not one of ['critic', 'episode_"),
+        (["loss.dual_signal=pid", "loss.dual_window=0"], "loss.dual_window=0 must be >= 1"),
+        (["loss.dual_signal=pid", "loss.dual_warmup_frames=-1"], "loss.dual_warmup_frames=-1 must be >= 0"),
     ],
 )
 def test_options_the_preset_does_not_read_are_refused_before_work(tmp_path, overrides, expected):
@@ -370,3 +375,24 @@ def test_an_exported_agent_loads_weights_only_and_acts_as_trained(tmp_path):
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         assert actor(observation)["action"].shape == (2, 1)
     assert export_agent(run_dir, tmp_path / "again.pt").is_file()
+
+
+def test_a_measured_multipliers_window_is_checkpointed_and_a_resume_records_each_batch_once(tmp_path, monkeypatch):
+    from torchrl_scvar.objectives import MeasuredMultiplier
+
+    run_dir = tmp_path / "run"
+    train(toy_config(run_dir, "algorithm=sac_pid"))
+    shutil.rmtree(run_dir / "checkpoints" / f"{256:012d}")  # as if killed after the checkpoint at 128 frames
+    (run_dir / "checkpoints" / "latest").write_text(f"{128:012d}")
+    saved = torch.load(run_dir / "checkpoints" / f"{128:012d}" / "state.pt")["agent"]["loss"]
+    assert torch.isfinite(saved["constraint.measured.costs"]).sum() > 0  # the window is in the checkpoint
+    records, record = [], MeasuredMultiplier.record
+
+    def recording(self, costs, frames):
+        records.append((frames, torch.equal(self.costs, saved["constraint.measured.costs"]) if not records else None))
+        record(self, costs, frames)
+
+    monkeypatch.setattr(MeasuredMultiplier, "record", recording)
+    resume(run_dir)
+    # The resumed run starts from the checkpoint's window (nothing lost) and records the batches after it once.
+    assert records == [(192, True), (256, None)]

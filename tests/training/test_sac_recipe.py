@@ -15,7 +15,7 @@ from torchrl_scvar.training.config import ConfigError
 from torchrl_scvar.training.plot import read_scalar
 
 # The baselines and the paper's method in the default suite, every other preset with --run-slow.
-FAST_PRESETS = ("sac", "sac_lag", "wcsac", "cal", "gmm_ssac", "gmm_ssac_plus")
+FAST_PRESETS = ("sac", "sac_lag", "sac_pid", "wcsac", "cal", "gmm_ssac", "gmm_ssac_plus", "gmm_ssac_measured")
 
 
 @pytest.mark.parametrize(

@@ -16,7 +16,12 @@ from torchrl_scvar.objectives.cost_critics import (
     GMMCostCritic,
     ScalarCostCritic,
 )
-from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, StatewiseLagrange
+from torchrl_scvar.objectives.lagrange import (
+    MEASURED_SIGNALS,
+    LagrangeMultiplier,
+    MeasuredMultiplier,
+    StatewiseLagrange,
+)
 from torchrl_scvar.objectives.presets import (
     ALGORITHMS,
     PPO_ALGORITHMS,
@@ -46,6 +51,8 @@ __all__ = [
     "GMMCostCritic",
     "GaussianCostCritic",
     "LagrangeMultiplier",
+    "MEASURED_SIGNALS",
+    "MeasuredMultiplier",
     "PPO_ALGORITHMS",
     "REGRESSIONS",
     "SafePPOLoss",

@@ -35,7 +35,7 @@ from torchrl_scvar._validation import (
 )
 from torchrl_scvar.mixture import DEAD_WEIGHT
 from torchrl_scvar.objectives.cost_critics import CostCritic, GMMCostCritic
-from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, StatewiseLagrange
+from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, MeasuredMultiplier, StatewiseLagrange
 from torchrl_scvar.risk import RiskMeasure, gaussian_cvar
 
 __all__ = [
@@ -89,6 +89,13 @@ class CostConstraint(nn.Module):
         augmented_scale: >= 0, see above.
         nonnegative_coefficient: clamp the actor's coefficient at 0.
         adaptive_risk_level: read a per-sample tail level alpha(s) from ``risk_level`` (written by the actor).
+        measured: a :class:`~torchrl_scvar.objectives.lagrange.MeasuredMultiplier`: the multiplier is driven by the
+            measured cost of recent training episodes (fed by :meth:`ConstraintHost.observe_episodes`), not by the
+            critic. With one kappa it replaces the critic-driven one. With ``dual="statewise"`` it sets the scale
+            and the critic still decides where: the actor's coefficient at s is ``lambda kappa(s) / mean_batch
+            kappa(s)``, kappa(s) learning from the critic's risk state by state as before.
+        normalize_actor: divide the actor's loss by ``1 + coefficient`` (OmniSafe, FSRL and SafePO do, so that a
+            large multiplier does not blow up the actor's step).
     """
 
     def __init__(
@@ -103,6 +110,8 @@ class CostConstraint(nn.Module):
         augmented_scale: float = 0.0,
         nonnegative_coefficient: bool = False,
         adaptive_risk_level: bool = False,
+        measured: MeasuredMultiplier | None = None,
+        normalize_actor: bool = False,
     ) -> None:
         super().__init__()
         if not isinstance(cost_critic, CostCritic):
@@ -129,6 +138,9 @@ class CostConstraint(nn.Module):
         self.threshold, self.gamma = float(threshold), float(gamma)
         self.augmented_scale, self.nonnegative_coefficient = float(augmented_scale), nonnegative_coefficient
         self.adaptive_risk_level = adaptive_risk_level
+        if measured is not None and not isinstance(measured, MeasuredMultiplier):
+            raise ValueError(f"measured must be a MeasuredMultiplier; got {type(measured).__name__}.")
+        self.measured, self.normalize_actor = measured, bool(normalize_actor)
 
     @property
     def out_keys(self) -> list[str]:
@@ -138,29 +150,52 @@ class CostConstraint(nn.Module):
     @property
     def diagnostic_keys(self) -> list[str]:
         """The entries :meth:`diagnostics` writes (:meth:`ConstraintHost.diagnostics`)."""
-        keys = ["risk", "kappa"] + (["kappa_max", "infeasible_states"] if self.dual == "statewise" else [])
+        keys = ["risk", "kappa"]
+        if self.measured is not None:
+            keys += ["measured_cost", "measured_risk", "measured_episodes", "lambda"]
+        keys += ["kappa_max", "infeasible_states"] if self.dual == "statewise" else []
         if isinstance(self.cost_critic, GMMCostCritic):
             keys += ["cost_weight_mean", "risk_component_histogram", "dead_components", "dead_cvar_max"]
             keys += ["risk_argmax_dead"]
         return keys + (["risk_level"] if self.adaptive_risk_level else [])
 
+    def dual_parameters(self) -> list[nn.Parameter]:
+        """The parameters of the dual weight(s) that the loss's optimizer steps."""
+        if self.measured is None:
+            return list(self.lagrange.parameters())
+        # With one kappa the measured multiplier replaces it; kappa(s) still learns where it decides the states.
+        statewise = list(self.lagrange.parameters()) if self.dual == "statewise" else []
+        return statewise + list(self.measured.parameters())
+
     def kappa(self, observation: Tensor | None = None) -> Tensor:
-        """The dual weight: a scalar, or kappa(s) ``[*batch]`` at ``observation`` for ``dual="statewise"``."""
-        return self.lagrange(observation) if self.dual == "statewise" else self.lagrange()
+        """The dual weight: a scalar (a measured multiplier's lambda where it replaces kappa), or kappa(s)
+        ``[*batch]`` at ``observation`` for ``dual="statewise"``."""
+        if self.dual == "statewise":
+            return self.lagrange(observation)
+        return self.lagrange() if self.measured is None else self.measured()
 
     def actor_coefficient(self, risk_data: Tensor, observation: Tensor | None = None) -> Tensor:
         """The detached weight of ``Risk(s, pi(s))`` in the actor's loss (see the class docstring): a scalar, or one
         per state ``[*batch]`` for ``dual="statewise"``."""
         with torch.no_grad():
+            if self.measured is not None:
+                if self.dual != "statewise":
+                    return self.measured().detach().clone()
+                kappa = self.kappa(observation)
+                return self.measured() * kappa / kappa.mean().clamp_min(torch.finfo(kappa.dtype).tiny)
             coefficient = self.kappa(observation)
             if self.dual == "batch":
                 coefficient = coefficient + self.augmented_scale * (risk_data.mean() - self.threshold)
             return coefficient.clamp_min(0) if self.nonnegative_coefficient else coefficient
 
     def dual_loss(self, risk: Tensor, threshold: float, observation: Tensor | None = None) -> Tensor:
-        """The dual weight's loss on ``risk`` (possibly empty: then 0, no gradient to the weight)."""
+        """The dual weight's loss on ``risk`` (possibly empty: then 0, no gradient to the weight); with a measured
+        multiplier its own loss (:meth:`MeasuredMultiplier.loss`), plus kappa(s)'s where the dual is state-wise."""
+        if self.measured is not None and self.dual != "statewise":
+            return self.measured.loss()
+        measured = 0.0 if self.measured is None else self.measured.loss()
         if self.dual == "statewise":
-            return self.lagrange.loss(risk, threshold, observation)
+            return self.lagrange.loss(risk, threshold, observation) + measured
         return self.lagrange.loss(risk, threshold) if risk.numel() else self.lagrange() * 0.0
 
     def diagnostics(
@@ -178,6 +213,12 @@ class CostConstraint(nn.Module):
         constraint looks infeasible, are logged)."""
         kappa = self.kappa() if kappa is None else kappa
         out = {"risk": risk.detach().mean(), "kappa": kappa.detach().mean()}
+        if self.measured is not None:
+            # Beside the critic's risk, what the episodes measured: J_C, the window's risk and how many it holds.
+            out["measured_cost"] = self.measured.measured_cost()
+            out["measured_risk"] = self.measured.measured_risk()
+            out["measured_episodes"] = torch.tensor(float(self.measured.episodes))
+            out["lambda"] = self.measured().detach().clone()
         if self.dual == "statewise":
             # A state whose kappa(s) sits at the cap looks infeasible: no action there meets Risk <= d.
             out["kappa_max"] = kappa.detach().max()
@@ -240,6 +281,18 @@ class ConstraintHost:
         )
         first_layer = next((m for m in constraint.cost_critic.network.modules() if isinstance(m, nn.Linear)), None)
         self._cost_critic_in_features = None if first_layer is None else first_layer.in_features
+
+    def observe_episodes(self, data: TensorDictBase, frames: int) -> None:
+        """Feed a measured multiplier (``constraint.measured``) the costs of the training episodes that finished in
+        a collected batch, ``("next", "episode_cost")`` where ``("next", "done")``, and the run's frame count; nothing
+        for a critic-driven dual. Call it once per collected batch, before its updates."""
+        if self.constraint is None or self.constraint.measured is None:
+            return
+        done, cost = data.get(("next", "done"), None), data.get(("next", "episode_cost"), None)
+        if done is None or cost is None:  # a batch without new frames
+            self.constraint.measured.record(torch.zeros(0), frames)
+            return
+        self.constraint.measured.record(cost[done.expand_as(cost)], frames)
 
     def _check_input_sizes(self, tensordict: TensorDictBase) -> None:
         """Raise a ``ValueError`` naming the sizes when the batch's entries do not fit the cost critic's input layer

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from torchrl_scvar._validation import check_choice
 
-__all__ = ["LagrangeMultiplier", "StatewiseLagrange"]
+__all__ = ["MEASURED_SIGNALS", "LagrangeMultiplier", "MeasuredMultiplier", "StatewiseLagrange"]
 
 PARAMETERIZATIONS = ("softplus", "exp")
 
@@ -135,3 +135,138 @@ class StatewiseLagrange(nn.Module):
 
     def extra_repr(self) -> str:
         return f"cap={self.cap}, floor={self.floor}, warmup={self.warmup}"
+
+
+MEASURED_SIGNALS = ("episode_cost", "pid", "episode_risk")
+"""The measured signals of :class:`MeasuredMultiplier` (a SAC-family preset's ``dual_signal`` besides
+``"critic"``, its cost critic on replay pairs: the paper's Eq. 22)."""
+
+
+class MeasuredMultiplier(nn.Module):
+    """A multiplier lambda >= 0 driven by what the training episodes measured, as OmniSafe, FSRL and SafePO drive
+    theirs, instead of by a cost critic read on replay pairs.
+
+    It keeps the undiscounted costs of the last ``window`` finished training episodes (:meth:`record`; buffers, so
+    the window is part of every checkpoint), and by ``signal``:
+
+    - ``"episode_cost"`` (OmniSafe's SAC-Lag): J_C = the window's mean; lambda is a parameter that the loss's
+      optimizer steps on :meth:`loss` ``= -lambda (J_C - D)`` (Adam in the recipes), clamped at >= 0 before each
+      use;
+    - ``"episode_risk"`` (ours): the same step on ``risk(window) - D``, with the preset's risk measure read on the
+      measured costs (the empirical CVaR_alpha of the window for a CVaR-type preset: the mean of its
+      ceil(alpha N) largest costs), so that a rare catastrophe that the window's mean hides still raises lambda;
+    - ``"pid"`` (Stooke, Achiam and Abbeel 2020, in OmniSafe's form): at each record with finished episodes,
+      ``delta = J_C - D``, ``I <- max(0, I + k_i delta)``, ``P <- EMA(delta)``, ``D_term <- max(0, EMA(J_C) -
+      EMA(J_C) d_delay records ago)``, ``lambda = max(0, k_p P + I + k_d D_term)``; :meth:`loss` is zero.
+
+    lambda does not move before ``warmup_frames`` frames or while the window is empty (the diagnostics say how many
+    episodes it holds).
+
+    Args:
+        signal: ``"episode_cost"``, ``"episode_risk"`` or ``"pid"``.
+        cost_limit: D, the episodic cost limit, >= 0.
+        window: N, the episodes the signal is read over (OmniSafe: 10), >= 1.
+        warmup_frames: frames before lambda moves (OmniSafe's is ~200k), >= 0.
+        initial_value: lambda at the start, >= 0 (OmniSafe: 0.001).
+        risk_level: alpha of ``"episode_risk"``'s empirical CVaR; None: the window's mean (an expectation preset).
+        pid_gains: ``(k_p, k_i, k_d)``; ema: the EMAs' weight of the past; d_delay: records between the D term's
+            two EMAs.
+    """
+
+    def __init__(
+        self,
+        signal: str,
+        cost_limit: float,
+        *,
+        window: int = 10,
+        warmup_frames: int = 0,
+        initial_value: float = 0.001,
+        risk_level: float | None = None,
+        pid_gains: tuple[float, float, float] = (0.1, 0.01, 0.01),
+        ema: float = 0.95,
+        d_delay: int = 10,
+    ) -> None:
+        super().__init__()
+        check_choice(signal, "dual_signal", MEASURED_SIGNALS)
+        for name, value, low in (("dual_window", window, 1), ("dual_warmup_frames", warmup_frames, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}; got {value!r}.")
+        if not cost_limit >= 0 or not initial_value >= 0:
+            raise ValueError(f"cost_limit and initial_value must be >= 0; got {cost_limit}, {initial_value}.")
+        if risk_level is not None and not 0 < risk_level <= 1:
+            raise ValueError(f"risk_level must lie in (0, 1]; got {risk_level}.")
+        self.signal, self.cost_limit, self.warmup_frames = signal, float(cost_limit), warmup_frames
+        self.risk_level, self.pid_gains, self.ema, self.d_delay = risk_level, tuple(pid_gains), ema, d_delay
+        self.register_buffer("costs", torch.full((window,), math.nan))
+        self.register_buffer("frames", torch.zeros((), dtype=torch.long))
+        if signal == "pid":
+            self.register_buffer("value", torch.tensor(float(initial_value)))
+            self.register_buffer("integral", torch.zeros(()))
+            self.register_buffer("proportional", torch.zeros(()))
+            self.register_buffer("cost_ema", torch.zeros(()))
+            self.register_buffer("cost_ema_history", torch.full((d_delay,), math.nan))
+        else:
+            self.raw = nn.Parameter(torch.tensor(float(initial_value)))
+
+    @property
+    def episodes(self) -> int:
+        """How many episodes the window holds (up to its size)."""
+        return int(self.costs.isfinite().sum())
+
+    @property
+    def active(self) -> bool:
+        return self.episodes > 0 and int(self.frames) >= self.warmup_frames
+
+    def measured_cost(self) -> Tensor:
+        """J_C, the window's mean episode cost (NaN while it is empty)."""
+        seen = self.costs[self.costs.isfinite()]
+        return seen.mean() if seen.numel() else torch.tensor(math.nan)
+
+    def measured_risk(self) -> Tensor:
+        """The window's risk: its empirical CVaR at ``risk_level`` (its mean without one; NaN while empty)."""
+        seen = self.costs[self.costs.isfinite()]
+        if not seen.numel() or self.risk_level is None:
+            return self.measured_cost()
+        tail = max(1, math.ceil(self.risk_level * seen.numel()))
+        return seen.topk(tail).values.mean()
+
+    @torch.no_grad()
+    def record(self, episode_costs: Tensor, frames: int) -> None:
+        """Add the costs of the training episodes that just finished ``[n]`` (oldest leave the window) and the run's
+        frame count; a PID multiplier takes its step here."""
+        self.frames.fill_(frames)
+        episode_costs = episode_costs.detach().reshape(-1).to(self.costs)
+        if not episode_costs.numel():
+            return
+        self.costs.copy_(torch.cat([self.costs, episode_costs])[-self.costs.numel() :])
+        if self.signal == "pid" and self.active:
+            self._pid_step(self.measured_cost())
+
+    def _pid_step(self, cost: Tensor) -> None:
+        k_p, k_i, k_d = self.pid_gains
+        delta = cost - self.cost_limit
+        self.integral.copy_((self.integral + k_i * delta).clamp_min(0))
+        self.proportional.mul_(self.ema).add_((1 - self.ema) * delta)
+        self.cost_ema.mul_(self.ema).add_((1 - self.ema) * cost)
+        delayed = self.cost_ema_history[0]
+        derivative = (self.cost_ema - delayed).clamp_min(0) if delayed.isfinite() else torch.zeros(())
+        self.cost_ema_history.copy_(torch.cat([self.cost_ema_history[1:], self.cost_ema.reshape(1)]))
+        self.value.copy_((k_p * self.proportional + self.integral + k_d * derivative).clamp_min(0))
+
+    def forward(self) -> Tensor:
+        """lambda, a scalar tensor."""
+        if self.signal == "pid":
+            return self.value
+        with torch.no_grad():
+            self.raw.clamp_(min=0)  # OmniSafe clamps after each step; here before the next use
+        return self.raw
+
+    def loss(self) -> Tensor:
+        """``-lambda (signal - D)``, the measured signal detached; zero (no step) while inactive, and for PID."""
+        if self.signal == "pid" or not self.active:
+            return self() * 0.0
+        signal = self.measured_risk() if self.signal == "episode_risk" else self.measured_cost()
+        return -self() * (signal - self.cost_limit)
+
+    def extra_repr(self) -> str:
+        return f"signal={self.signal!r}, cost_limit={self.cost_limit:g}, window={self.costs.numel()}"

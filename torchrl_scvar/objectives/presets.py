@@ -6,6 +6,7 @@ name               cost critic  risk                             dual / actor co
 ================== ============ ================================ ==================================================
 sac                none         none                             none (plain SAC)
 sac_lag            scalar TD    expectation                      kappa (softplus)
+sac_pid            scalar TD    expectation                      PID lambda on measured episode costs (OmniSafe)
 wcsac              Gaussian     Gaussian CVaR (alpha 0.5)        kappa - damp, damp_scale 10 (official defaults)
 cal                ensemble 4   UCB mean + 0.5 std               max(0, lambda + 10 (UCB - d)), lambda = exp(p)
 gmm_ssac           GMM (K = 4)  SCVaR (alpha 0.5)                kappa (softplus)
@@ -16,7 +17,18 @@ gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
 gmm_ssac_plus      GMM          SCVaR + its excess over d        kappa(s), state-wise (ours; see below)
+gmm_ssac_measured  GMM          SCVaR + its excess over d        measured CVaR of episode costs x kappa(s) (ours)
 ================== ============ ================================ ==================================================
+
+Every constrained preset takes ``dual_signal`` (:class:`ConstraintOptions`): ``"critic"`` (the multiplier learns
+from the cost critic on replay pairs, Eq. 22: the paper's presets' default) or a measured signal, the undiscounted
+cost of the last N finished training episodes (:class:`~torchrl_scvar.objectives.lagrange.MeasuredMultiplier`):
+``"episode_cost"`` (OmniSafe's SAC-Lag), ``"pid"`` (the PID Lagrangian) or ``"episode_risk"`` (ours: the preset's
+risk measure read on the measured costs).
+
+``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with the multiplier's scale
+driven by the empirical CVaR_alpha of the last 10 training episodes' costs against D (``dual_signal=
+"episode_risk"``), kappa(s) still deciding which states carry it, and the actor's loss divided by 1 + coefficient.
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
@@ -52,8 +64,13 @@ from torchrl_scvar.objectives.cost_critics import (
     GMMCostCritic,
     ScalarCostCritic,
 )
-from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, StatewiseLagrange
-from torchrl_scvar.objectives.safe_ppo import SafePPOLoss
+from torchrl_scvar.objectives.lagrange import (
+    MEASURED_SIGNALS,
+    LagrangeMultiplier,
+    MeasuredMultiplier,
+    StatewiseLagrange,
+)
+from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 from torchrl_scvar.risk import (
     Expectation,
@@ -106,6 +123,13 @@ class Algorithm:
 ALGORITHMS: dict[str, Algorithm] = {
     "sac": Algorithm("SAC without a cost term"),
     "sac_lag": Algorithm("SAC-Lag: scalar TD cost critic, expected cost", "scalar", "expectation"),
+    "sac_pid": Algorithm(
+        "SAC-PID (OmniSafe's SACPID): SAC-Lag's critic, a PID Lagrangian on the measured cost of the last 10 "
+        "training episodes, the actor's loss divided by 1 + lambda",
+        "scalar",
+        "expectation",
+        options=(("dual_signal", "pid"), ("normalize_actor", True)),
+    ),
     "wcsac": Algorithm(
         "WC-SAC: Gaussian cost critic (mean and variance), Gaussian CVaR",
         "gaussian",
@@ -160,6 +184,25 @@ ALGORITHMS: dict[str, Algorithm] = {
             ("scvar_excess", True),
         ),
     ),
+    "gmm_ssac_measured": Algorithm(
+        "ours, not the paper's: gmm_ssac_plus whose multiplier's scale is driven by the empirical CVaR_alpha of the "
+        "last 10 training episodes' costs against D, kappa(s) deciding which states carry it, the actor's loss "
+        "divided by 1 + its coefficient",
+        "gmm",
+        "scvar",
+        alpha=0.5,
+        options=(
+            ("dual", "statewise"),
+            ("weight_floor", 0.02),
+            ("reseed_dead", True),
+            ("regression", "moments"),
+            ("nonnegative_loc", True),
+            ("positive_map", "abs"),
+            ("scvar_excess", True),
+            ("dual_signal", "episode_risk"),
+            ("normalize_actor", True),
+        ),
+    ),
 }
 
 # Settings of ConstraintOptions whose None means "the preset's value, else the paper's" (this one).
@@ -171,6 +214,8 @@ PRESET_OPTIONS = {
     "nonnegative_loc": False,
     "positive_map": "softplus",
     "scvar_excess": False,
+    "dual_signal": "critic",
+    "normalize_actor": False,
 }
 
 
@@ -259,6 +304,12 @@ class ConstraintOptions:
             ``"initial"`` (one kappa on the initial states' risk); see :class:`CostConstraint`.
         dual_cap, dual_warmup, dual_hidden: the state-wise multiplier's cap, warm-up (updates without a dual
             step) and network (:class:`~torchrl_scvar.objectives.lagrange.StatewiseLagrange`).
+        dual_signal: what drives the multiplier: ``"critic"`` (Eq. 22, the paper) or a measured signal,
+            ``"episode_cost"``, ``"pid"`` or ``"episode_risk"``
+            (:class:`~torchrl_scvar.objectives.lagrange.MeasuredMultiplier`, which needs the episodic cost limit D);
+            None: the preset's.
+        dual_window, dual_warmup_frames: the measured signal's N episodes and the frames before lambda moves.
+        normalize_actor: divide the actor's loss by 1 + its coefficient; None: the preset's.
     """
 
     alpha: float | None = None
@@ -288,6 +339,10 @@ class ConstraintOptions:
     dual_cap: float = 100.0
     dual_warmup: int = 128
     dual_hidden: tuple[int, ...] = (64, 64)
+    dual_signal: str | None = None
+    dual_window: int = 10
+    dual_warmup_frames: int = 0
+    normalize_actor: bool | None = None
 
     def __post_init__(self) -> None:
         if self.regression is not None:
@@ -296,6 +351,12 @@ class ConstraintOptions:
             check_choice(self.dual, "dual", DUALS)
         if self.positive_map is not None:
             check_choice(self.positive_map, "positive_map", POSITIVE_MAPS)
+        if self.dual_signal is not None:
+            check_choice(self.dual_signal, "dual_signal", ("critic", *MEASURED_SIGNALS))
+        for name, low in (("dual_window", 1), ("dual_warmup_frames", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}; got {value!r}.")
         if self.weight_floor is not None and not 0 <= self.weight_floor < 1:
             raise ValueError(f"weight_floor must lie in [0, 1); got {self.weight_floor}.")
         if self.dual == "statewise" and self.fixed_lagrange:
@@ -368,11 +429,12 @@ def make_constraint(
     cost_critic_network: TensorDictModule | None = None,
     in_keys: Sequence = ("observation", "action"),
     observation_dim: int | None = None,
+    cost_limit: float | None = None,
 ) -> CostConstraint | None:
     """The :class:`CostConstraint` of a preset (``None`` for ``"sac"``), with a fresh cost critic network over
     ``in_features`` inputs unless ``cost_critic_network`` is given. ``options``: the preset's settings a user
     changes (default :class:`ConstraintOptions`); ``observation_dim``: the state-wise multiplier's input size
-    (needed for ``dual="statewise"``)."""
+    (needed for ``dual="statewise"``); ``cost_limit``: D, needed by a measured ``dual_signal``."""
     spec = check_algorithm(algorithm)
     if not spec.constrained:
         return None
@@ -435,6 +497,31 @@ def make_constraint(
             spec.nonnegative_coefficient if options.nonnegative_coefficient is None else options.nonnegative_coefficient
         ),
         adaptive_risk_level=spec.adaptive_risk_level,
+        measured=_make_measured(algorithm, spec, options, alpha, cost_limit),
+        normalize_actor=options.normalize_actor,
+    )
+
+
+def _make_measured(algorithm: str, spec: Algorithm, options: ConstraintOptions, alpha, cost_limit):
+    if options.dual_signal == "critic":
+        return None
+    if cost_limit is None:
+        raise ValueError(
+            f"dual_signal={options.dual_signal!r} needs cost_limit, the episodic limit D its measured episode costs "
+            "are held to (task_constraint(env, gamma).cost_limit for a known env)."
+        )
+    tail = spec.risk in ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
+    if options.dual_signal == "episode_risk" and not tail:
+        raise ValueError(
+            f"dual_signal='episode_risk' reads the preset's risk level on the episode costs; {algorithm!r}'s risk "
+            f"({spec.risk}) has none: use 'episode_cost'."
+        )
+    return MeasuredMultiplier(
+        options.dual_signal,
+        check_nonnegative_number(cost_limit, "cost_limit"),
+        window=options.dual_window,
+        warmup_frames=options.dual_warmup_frames,
+        risk_level=alpha if options.dual_signal == "episode_risk" else None,
     )
 
 
@@ -462,6 +549,7 @@ def make_safe_sac_loss(
     threshold: float | None = None,
     gamma: float = 0.99,
     options: ConstraintOptions | None = None,
+    cost_limit: float | None = None,
     sac_kwargs: dict | None = None,
 ) -> SafeSACLoss:
     """The :class:`SafeSACLoss` of a preset (see the module's table), its value estimator set to ``gamma``.
@@ -475,6 +563,8 @@ def make_safe_sac_loss(
             (``task_constraint(env, gamma).threshold`` for a known env).
         gamma: discount of rewards and costs.
         options: the constraint's settings (:class:`ConstraintOptions`; the GMM presets need its ``loc_range``).
+        cost_limit: D, the episodic cost limit, needed by a measured ``dual_signal`` (``sac_pid``,
+            ``gmm_ssac_measured``): feed it with ``loss.observe_episodes(batch, frames)`` once per collected batch.
         sac_kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments.
     """
     _check_family(algorithm, ALGORITHMS, "make_safe_sac_loss", PPO_ALGORITHMS, "make_safe_ppo_loss")
@@ -486,6 +576,7 @@ def make_safe_sac_loss(
         gamma=gamma,
         options=options,
         observation_dim=observation_dim,
+        cost_limit=cost_limit,
     )
     loss = SafeSACLoss(actor_network, qvalue_network, constraint, **(sac_kwargs or {}))
     loss.make_value_estimator(gamma=gamma)
@@ -511,6 +602,11 @@ def make_safe_ppo_loss(
     :func:`make_safe_sac_loss`."""
     _check_family(algorithm, PPO_ALGORITHMS, "make_safe_ppo_loss", ALGORITHMS, "make_safe_sac_loss")
     threshold = _required_threshold(algorithm, threshold)
+    if options is not None and options.dual_signal not in (None, "critic"):
+        raise ValueError(
+            f"options.dual_signal={options.dual_signal!r} is the SAC presets' option; a PPO loss's dual is chosen with "
+            f"make_safe_ppo_loss(dual_signal=...), one of {list(DUAL_SIGNALS)}."
+        )
     constraint = make_constraint(
         algorithm,
         observation_dim,

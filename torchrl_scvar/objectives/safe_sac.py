@@ -111,6 +111,8 @@ class SafeSACLoss(ConstraintHost, SACLoss):
         coefficient = constraint.actor_coefficient(risk_data, self._dual_observation(tensordict))
         risk_policy = self.risk_of(critic_input, risk_level)
         loss_actor = self._alpha * log_prob - (min_qvalue - coefficient * risk_policy)
+        if constraint.normalize_actor:
+            loss_actor = loss_actor / (1 + coefficient)
         loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
         return loss_actor, {
             "log_prob": log_prob.detach(),

@@ -15,6 +15,7 @@ from torchrl_scvar.objectives import (
     ALGORITHMS,
     DUAL_SIGNALS,
     DUALS,
+    MEASURED_SIGNALS,
     PPO_ALGORITHMS,
     REGRESSIONS,
     Algorithm,
@@ -72,7 +73,7 @@ COMMON_NUMBERS = {
     "network.hidden_layers": Number(1, integer=True),
 }
 # Named choices whose null means the preset's value (or, for compile.mode, torch's default).
-NULLABLE_CHOICES = ("loss.regression", "loss.dual", "loss.positive_map", "compile.mode")
+NULLABLE_CHOICES = ("loss.regression", "loss.dual", "loss.positive_map", "compile.mode", "loss.dual_signal")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
 # Switches whose null means the preset's value (for compile.bellman_em: on where torch can compile it).
@@ -103,6 +104,7 @@ class Recipe:
     algorithms: Mapping[str, Algorithm]
     numbers: Mapping[str, Number] = field(default_factory=dict)
     choices: Mapping[str, object] = field(default_factory=dict)
+    nullable_switches: tuple[str, ...] = ()
 
 
 RECIPES = {
@@ -117,8 +119,11 @@ RECIPES = {
             "optim.target_update_tau": Number(0, 1, open_low=True),
             "loss.dual_cap": Number(0, open_low=True),
             "loss.dual_warmup": Number(0, integer=True),
+            "loss.dual_window": Number(1, integer=True),
+            "loss.dual_warmup_frames": Number(0, integer=True),
         },
-        {"replay_buffer.storage": STORAGES, "loss.dual": DUALS},
+        {"replay_buffer.storage": STORAGES, "loss.dual": DUALS, "loss.dual_signal": ("critic", *MEASURED_SIGNALS)},
+        ("loss.normalize_actor",),
     ),
     "ppo_scvar": Recipe(
         "recipes/ppo_scvar.py",
@@ -173,7 +178,7 @@ def validate_config(config: Mapping, recipe: Recipe, overrides: Sequence[str] = 
     for key in SWITCHES:
         if not isinstance(_get(config, key), bool):
             problems.append(f"{key}={_get(config, key)!r} must be true or false")
-    for key in NULLABLE_SWITCHES:
+    for key in (*NULLABLE_SWITCHES, *recipe.nullable_switches):
         if _get(config, key) is not None and not isinstance(_get(config, key), bool):
             problems.append(f"{key}={_get(config, key)!r} must be true, false or null (the preset's)")
     loss = _get(config, "loss")
@@ -294,6 +299,12 @@ def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -
         return f"the augmented term applies to loss.dual=batch, not {dual}"
     if key in ("loss.dual_cap", "loss.dual_warmup") and dual != "statewise":
         return f"it is the state-wise multiplier's, and loss.dual is {dual}"
+    if config["algorithm"] in ALGORITHMS:
+        signal = config["loss"].get("dual_signal") or dict(algorithm.options).get("dual_signal", "critic")
+        if key in ("loss.dual_window", "loss.dual_warmup_frames") and signal == "critic":
+            return "it is a measured multiplier's, and loss.dual_signal is critic"
+        if key == "loss.dual_signal" and signal == "episode_risk" and algorithm.risk not in TAIL_RISKS:
+            return f"episode_risk reads the preset's risk level, and its risk, {algorithm.risk}, has none"
     return None
 
 
@@ -349,6 +360,8 @@ class Settings:
             risk=algorithm.risk,
             alpha=algorithm.alpha if options.alpha is None else options.alpha,
             dual=options.dual,
+            dual_signal=options.dual_signal,
+            normalize_actor=options.normalize_actor,
             augmented_scale=algorithm.augmented_scale if options.augmented_scale is None else options.augmented_scale,
             nonnegative_coefficient=(
                 algorithm.nonnegative_coefficient
@@ -395,6 +408,13 @@ def resolve_settings(config: Mapping) -> Settings:
         **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
         loc_range=tuple(loss["loc_range"] or task.loc_range),
         compiled_em=config["compile"]["bellman_em"],
+        # The PPO recipe's dual_signal is SafePPOLoss's own (states, initial, episode_cost).
+        **(
+            {key: loss.get(key) for key in ("dual_signal", "normalize_actor")}
+            | {key: loss[key] for key in ("dual_window", "dual_warmup_frames") if key in loss}
+            if config["algorithm"] in ALGORITHMS
+            else {}
+        ),
     )
     algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
     return Settings(config, algorithm, info, task.cost_limit, task.horizon, task.threshold, hidden, options)

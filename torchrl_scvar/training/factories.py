@@ -68,8 +68,18 @@ def make_sac_loss(settings: Settings, env: EnvBase) -> tuple[SafeSACLoss, torch.
         threshold=settings.threshold,
         gamma=config["gamma"],
         options=settings.constraint,
+        cost_limit=settings.cost_limit,
         sac_kwargs={"loss_function": "l2", "alpha_init": config["loss"]["entropy_init"]},
     )
+    if (
+        loss.constraint is not None
+        and loss.constraint.measured is not None
+        and "episode_cost" not in env.observation_spec
+    ):
+        raise ValueError(
+            f"loss.dual_signal={loss.constraint.measured.signal} is driven by the training episodes' costs, and "
+            f"{config['env']} writes no episode_cost (torchrl_scvar.envs.EpisodeCostSum adds it)."
+        )
     return loss, actor
 
 
@@ -110,7 +120,7 @@ def make_optimizer(config: Mapping, loss: SafeSACLoss | SafePPOLoss) -> torch.op
         groups["alpha"] = [loss.log_alpha]
     if loss.constraint is not None:
         groups["cost_critic"] = loss.cost_critic_network_params
-        groups["lagrange"] = loss.constraint.lagrange.parameters()
+        groups["lagrange"] = loss.constraint.dual_parameters()
     lr = config["optim"]["lr"]
     return torch.optim.Adam(
         [

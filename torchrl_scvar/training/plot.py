@@ -55,10 +55,11 @@ def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, 0], rows[:, 1]
 
 
-def run_label(algorithm: str, alpha: float | None) -> str:
-    """What a run is called in figures and tables: the algorithm, and its risk level when one is set
-    (``wcsac-a0.1``)."""
-    return algorithm if alpha is None else f"{algorithm}-a{alpha:g}"
+def run_label(algorithm: str, alpha: float | None, dual_signal: str | None = None) -> str:
+    """What a run is called in figures and tables: the algorithm, its risk level when one is set and its dual
+    signal when one is set (``wcsac-a0.1``, ``sac_lag-episode_cost``)."""
+    label = algorithm if alpha is None else f"{algorithm}-a{alpha:g}"
+    return label if dual_signal is None else f"{label}-{dual_signal}"
 
 
 def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
@@ -67,7 +68,9 @@ def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
     groups = defaultdict(lambda: defaultdict(list))
     for run_dir in map(Path, run_dirs):
         config = OmegaConf.load(run_dir / "config.yaml")
-        label = run_label(config.algorithm, OmegaConf.select(config, "loss.alpha"))
+        label = run_label(
+            config.algorithm, OmegaConf.select(config, "loss.alpha"), OmegaConf.select(config, "loss.dual_signal")
+        )
         groups[config.env][label].append((run_dir, config))
     return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 

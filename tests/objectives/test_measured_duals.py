@@ -1,0 +1,141 @@
+"""Multipliers driven by measured episode costs: OmniSafe's SAC-Lag rule, the PID Lagrangian and our episode risk,
+checked against their equations on hand-made windows, and inside SafeSACLoss."""
+
+import math
+
+import pytest
+import torch
+
+from tests.objectives.helpers import make_batch, make_loss
+from torchrl_scvar.objectives import MeasuredMultiplier
+
+
+def recorded(signal, costs, **kwargs):
+    multiplier = MeasuredMultiplier(signal, 25.0, **kwargs)
+    for cost in costs:
+        multiplier.record(torch.tensor([cost]), frames=1000)
+    return multiplier
+
+
+def test_the_window_keeps_the_last_n_episodes_and_its_mean_is_j_c():
+    multiplier = recorded("episode_cost", [100.0, 1.0, 2.0, 3.0], window=3)
+    assert multiplier.episodes == 3 and multiplier.measured_cost().item() == pytest.approx(2.0)
+    multiplier.record(torch.tensor([10.0, 20.0]), frames=2000)  # two episodes end in one batch
+    assert sorted(multiplier.costs.tolist()) == [3.0, 10.0, 20.0]
+
+
+def test_episode_risk_is_the_empirical_cvar_of_the_window():
+    costs = [0.0] * 9 + [125.0]  # a catastrophe one time in ten: its mean is under D, its CVaR_0.1 is not
+    multiplier = recorded("episode_risk", costs, risk_level=0.1)
+    assert multiplier.measured_cost().item() == pytest.approx(12.5)
+    assert multiplier.measured_risk().item() == pytest.approx(125.0)  # the mean of the ceil(0.1 * 10) = 1 largest
+    assert recorded("episode_risk", costs, risk_level=0.3).measured_risk().item() == pytest.approx(125 / 3)
+
+
+def test_the_episode_cost_step_is_adam_on_minus_lambda_times_the_violation_clamped_at_0():
+    multiplier = recorded("episode_cost", [40.0, 30.0], initial_value=0.5)
+    (gradient,) = torch.autograd.grad(multiplier.loss(), multiplier.raw)
+    assert gradient.item() == pytest.approx(-(35.0 - 25.0))  # descent raises lambda while J_C > D
+    optimizer = torch.optim.Adam(multiplier.parameters(), lr=1.0)
+    safe = recorded("episode_cost", [0.0], initial_value=0.5)
+    optimizer = torch.optim.Adam(safe.parameters(), lr=1.0)
+    for _ in range(3):
+        optimizer.zero_grad()
+        safe.loss().backward()
+        optimizer.step()
+    assert safe().item() == 0.0  # clamped at 0, and it rises again as soon as J_C > D
+    safe.record(torch.full((10,), 50.0), frames=2000)
+    for _ in range(5):  # Adam's momentum first unwinds the three steps down
+        optimizer.zero_grad()
+        safe.loss().backward()
+        optimizer.step()
+    assert safe().item() > 0
+
+
+def test_no_finished_episode_and_the_warmup_leave_lambda_unchanged():
+    empty = MeasuredMultiplier("episode_cost", 25.0, initial_value=0.3)
+    assert math.isnan(empty.measured_cost().item()) and empty.loss().item() == 0.0
+    assert empty().item() == pytest.approx(0.3)
+    warming = MeasuredMultiplier("pid", 25.0, warmup_frames=5000, initial_value=0.3)
+    warming.record(torch.tensor([100.0]), frames=1000)
+    assert warming().item() == pytest.approx(0.3) and warming.episodes == 1
+    warming.record(torch.tensor([100.0]), frames=5000)
+    assert warming().item() != pytest.approx(0.3)
+
+
+def test_the_pid_multiplier_follows_stooke_et_al_in_omnisafes_form():
+    k_p, k_i, k_d, ema, delay = 0.1, 0.01, 0.05, 0.9, 2
+    multiplier = MeasuredMultiplier("pid", 25.0, window=1, pid_gains=(k_p, k_i, k_d), ema=ema, d_delay=delay)
+    integral = proportional = cost_ema = 0.0
+    history = []
+    for cost in (45.0, 65.0, 30.0, 10.0, 80.0):
+        multiplier.record(torch.tensor([cost]), frames=1000)
+        delta = cost - 25.0
+        integral = max(0.0, integral + k_i * delta)
+        proportional = ema * proportional + (1 - ema) * delta
+        cost_ema = ema * cost_ema + (1 - ema) * cost
+        derivative = max(0.0, cost_ema - history[-delay]) if len(history) >= delay else 0.0
+        history.append(cost_ema)
+        expected = max(0.0, k_p * proportional + integral + k_d * derivative)
+        assert multiplier().item() == pytest.approx(expected, rel=1e-5)
+    assert multiplier.loss().item() == 0.0  # it is set, not learned
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"signal": "episode_costs"}, "dual_signal"),
+        ({"window": 0}, "dual_window must be an integer >= 1"),
+        ({"warmup_frames": -1}, "dual_warmup_frames must be an integer >= 0"),
+    ],
+)
+def test_bad_settings_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        MeasuredMultiplier(**{"signal": "episode_cost", "cost_limit": 25.0, **kwargs})
+
+
+def test_episode_risk_needs_a_preset_with_a_risk_level_and_a_measured_signal_needs_d():
+    with pytest.raises(ValueError, match="episode_risk' reads the preset's risk level on the episode costs; 'sac_lag'"):
+        make_loss("sac_lag", dual_signal="episode_risk", cost_limit=25.0)
+    with pytest.raises(ValueError, match="needs cost_limit, the episodic limit D"):
+        make_loss("sac_lag", dual_signal="episode_cost", cost_limit=None)
+
+
+def test_in_the_loss_lambda_is_the_actors_coefficient_and_divides_its_loss():
+    batch = make_batch()
+    plain = make_loss("sac_lag", dual_signal="episode_cost", cost_limit=25.0)
+    normalized = make_loss("sac_lag", dual_signal="episode_cost", cost_limit=25.0, normalize_actor=True)
+    for loss in (plain, normalized):
+        with torch.no_grad():
+            loss.constraint.measured.raw.fill_(3.0)
+        collected = batch.clone().set(("next", "episode_cost"), torch.full((32, 1), 40.0))
+        collected.set(("next", "done"), torch.arange(32).reshape(32, 1) % 3 == 0)  # 11 episodes end: the last 10 kept
+        loss.observe_episodes(collected, frames=32)
+    torch.manual_seed(0)
+    out = plain(batch.clone())
+    torch.manual_seed(0)
+    divided = normalized(batch.clone())
+    assert out["actor_coefficient"].item() == 3.0 and plain.constraint.kappa().item() == 3.0
+    torch.testing.assert_close(divided["loss_actor"], out["loss_actor"] / 4)
+    # The dual term steps lambda alone, on the measured violation: J_C = 40 against D = 25.
+    (gradient,) = torch.autograd.grad(out["loss_lagrange"], plain.constraint.measured.raw)
+    assert gradient.item() == pytest.approx(-15.0)
+    assert set(plain.constraint.dual_parameters()) == {plain.constraint.measured.raw}
+    logged = plain.diagnostics(batch)
+    assert logged["measured_cost"].item() == 40.0 and logged["measured_episodes"].item() == 10
+    assert logged["lambda"].item() == 3.0 and "risk" in logged.keys()  # both views, side by side
+
+
+def test_with_a_statewise_dual_lambda_sets_the_scale_and_kappa_s_decides_where():
+    loss = make_loss("gmm_ssac_measured", cost_limit=1.0, dual_warmup=0)
+    batch = make_batch()
+    with torch.no_grad():
+        loss.constraint.measured.raw.fill_(2.0)
+        loss.constraint.lagrange.network[-1].weight.normal_()  # kappa(s) different per state
+    observation = batch.get("observation")
+    kappa = loss.constraint.kappa(observation)
+    coefficient = loss.constraint.actor_coefficient(torch.zeros(32), observation)
+    torch.testing.assert_close(coefficient, 2.0 * kappa / kappa.mean())
+    assert coefficient.mean().item() == pytest.approx(2.0)
+    parameters = set(loss.constraint.dual_parameters())
+    assert loss.constraint.measured.raw in parameters and len(parameters) > 1  # kappa(s) still learns
