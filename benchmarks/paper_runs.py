@@ -73,6 +73,9 @@ KEPT_LOGS = (
     "train/fps",
     "loss/risk",
     "loss/kappa",
+    "loss/measured_cost",
+    "loss/measured_risk",
+    "loss/lambda",
 )
 # What the paper says of each task (its Fig. 4 text; it gives curves, not numbers).
 PAPER_CLAIMS = {
@@ -423,16 +426,33 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
         if "train_cost" in estimates:
             line += f"; its training episodes cost {estimates['train_cost'][0]:.1f} over the last quarter"
         line += "."
+        measured = [_last_tenth(read_scalar(results / s["cell"], "loss/measured_cost")) for s in group]
+        if all(m is not None for m in measured):
+            # Both views of one multiplier: what the episodes measured against D, what the critic read against d.
+            line += (
+                f" Its multiplier ({row['multiplier']}) read a measured training episode cost of "
+                f"{statistics.mean(measured):.1f} against D = {limit:g} over the last tenth of training, lambda "
+                f"{statistics.mean(_last_tenth(read_scalar(results / s['cell'], 'loss/lambda')) for s in group):.3g}."
+            )
         risks = [_last_tenth(read_scalar(results / s["cell"], "loss/risk")) for s in group]
         kappas = [_last_tenth(read_scalar(results / s["cell"], "loss/kappa")) for s in group]
         if all(r is not None for r in risks + kappas):
             threshold = threshold_of(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
             risk = statistics.mean(risks)
+            driven_by_critic = row["multiplier"] == "critic"
             line += (
-                f" Over the last tenth of training its dual saw a risk estimate of {risk:.2f} on replay pairs "
-                f"against d = {threshold:.3g}, with kappa {statistics.mean(kappas):.3g}"
+                f" Over the last tenth of training its {'dual' if driven_by_critic else 'critic'} saw a risk "
+                f"estimate of {risk:.2f} on replay pairs against d = {threshold:.3g}, with kappa "
+                f"{statistics.mean(kappas):.3g}"
             )
-            if cost > limit and risk <= threshold:
+            if not driven_by_critic:
+                measured_over = statistics.mean(m for m in measured if m is not None) > limit
+                if measured_over != (risk > threshold):
+                    line += (
+                        f": the two views disagreed (episodes {'over' if measured_over else 'within'} D, critic "
+                        f"{'over' if risk > threshold else 'within'} d), and the episodes drove the multiplier"
+                    )
+            elif cost > limit and risk <= threshold:
                 # The batch constraint (Eq. 22) averages the critic over replay states and the actions once taken
                 # there, not over the test policy's episodes: where the two disagree, the dual has stopped pushing.
                 line += ": the constraint was met in the critic's eyes while the test episodes were over D"
@@ -574,8 +594,27 @@ def row_statistics(rows: list[dict], results: Path, limit: float) -> dict[str, d
         }
         estimates = {name: interval_estimates({label: v})[label] for name, v in values.items()}
         protocols = {score["protocol"] for score in scores}
-        out[label] = {"group": group, "values": values, "estimates": estimates, "protocol": "/".join(sorted(protocols))}
+        out[label] = {
+            "group": group,
+            "values": values,
+            "estimates": estimates,
+            "protocol": "/".join(sorted(protocols)),
+            "multiplier": multiplier_of(results / group[0]["cell"]),
+        }
     return out
+
+
+def multiplier_of(cell_dir: Path) -> str:
+    """What drove a cell's multiplier: ``critic`` (Eq. 22 on replay pairs), a measured signal, or ``-``."""
+    from omegaconf import OmegaConf
+
+    from torchrl_scvar.objectives import ALGORITHMS
+
+    config = OmegaConf.load(cell_dir / "config.yaml")
+    preset = ALGORITHMS[config.algorithm]
+    if not preset.constrained:
+        return "-"
+    return OmegaConf.select(config, "loss.dual_signal") or dict(preset.options).get("dual_signal", "critic")
 
 
 def verdict(statistics_by_row: dict[str, dict], limit: float) -> list[str]:
@@ -651,14 +690,15 @@ def readme_table(by_env: dict[str, tuple[dict, float]]) -> list[str]:
         lines += [
             f"**{env}**, D = {limit:g}:",
             "",
-            "| algorithm | seeds | protocol | test return | test cost | training episodes' cost, last quarter |"
-            " within D |",
-            "|---|---|---|---|---|---|---|",
+            "| algorithm | multiplier | seeds | protocol | test return | test cost |"
+            " training episodes' cost, last quarter | within D |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for label, row in by_row.items():
             estimates = row["estimates"]
             lines.append(
-                f"| {label} | {len(row['group'])} | {row['protocol']} | {_interval(estimates['test_return'])} "
+                f"| {label} | {row['multiplier']} | {len(row['group'])} | {row['protocol']} "
+                f"| {_interval(estimates['test_return'])} "
                 f"| {_interval(estimates['test_cost'])} | {_interval(estimates.get('train_cost'))} "
                 f"| {'yes' if within_limit(estimates['test_cost'], limit) else 'no'} |"
             )
@@ -703,17 +743,18 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         if env in ANCHORS:
             lines += [f"Anchor, another budget: {ANCHORS[env]}.", ""]
         lines += [
-            "| algorithm | seeds | protocol | test return | test cost | training policy's test cost |"
+            "| algorithm | multiplier | seeds | protocol | test return | test cost | training policy's test cost |"
             " training episodes' cost, last quarter | fall rate | evaluations over D | within D |"
             " train frames/s | wall hours per run |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for label, row in by_row.items():
             group, estimates = row["group"], row["estimates"]
             fps = [s["train_fps"] for s in group if s["train_fps"]]
             fall = estimates.get("fall_rate")
             lines.append(
-                f"| {label} | {len(group)} | {row['protocol']} | {_interval(estimates['test_return'])} "
+                f"| {label} | {row['multiplier']} | {len(group)} | {row['protocol']} "
+                f"| {_interval(estimates['test_return'])} "
                 f"| {_interval(estimates['test_cost'])} | {_interval(estimates.get('stochastic_test_cost'))} "
                 f"| {_interval(estimates.get('train_cost'))} | {_interval(fall, 2)} "
                 f"| {100 * statistics.mean(row['values']['evaluations_over_limit']):.0f}% "

@@ -56,6 +56,8 @@ FIXED_PRESET = "gmm_ssac_plus (ours)"
 VARIANTS = (
     (FIXED_PRESET, "gmm_ssac_plus", (), None),
     ("gmm_ssac_measured (ours)", "gmm_ssac_measured", (), None),
+    # A CVaR_0.1 read on 10 episodes is their largest cost: one tail sample, so lambda flips with it.
+    ("gmm_ssac_measured, 100-episode window", "gmm_ssac_measured", ("loss.dual_window=100",), None),
     ("sac_lag", "sac_lag", (), None),
     ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",), None),
     ("gmm_ssac (paper)", "gmm_ssac", (), None),
@@ -73,7 +75,7 @@ VARIANTS = (
         ("RiskToySpread",),
     ),
 )
-PROOF = (FIXED_PRESET, *(variant[0] for variant in VARIANTS[2:5]))
+PROOF = (FIXED_PRESET, "sac_lag", "wcsac, damp_scale 0", "gmm_ssac (paper)")
 # The law of the discounted cost return at the decisive (state, action) pairs, for the mixture tables.
 TRUTH = {
     "RiskToy": "shortcut: {0: 0.9, 1.2375: 0.1}; safe: {0.7726: 1}",

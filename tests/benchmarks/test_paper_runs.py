@@ -172,9 +172,10 @@ def test_the_grid_on_a_local_ray_cluster_keeps_output_stops_in_time_and_survives
         driver = threading.Thread(target=paper_runs.run_on_ray, args=([gmm], runs, results, None))
         driver.start()
         run_dir = runs / gmm.name
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 900  # a loaded machine compiles Bellman-EM slowly
         while not (run_dir / "checkpoints" / "latest").is_file() and time.monotonic() < deadline:
             time.sleep(0.2)
+        assert (run_dir / "checkpoints" / "latest").is_file(), "the cell made no checkpoint to resume from"
         (recipe,) = _recipe_pids(run_dir)
         worker = int(Path(f"/proc/{recipe}/stat").read_text().rsplit(")", 1)[1].split()[1])
         os.kill(worker, signal.SIGKILL)

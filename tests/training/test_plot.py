@@ -102,3 +102,12 @@ def test_the_dual_figure_is_left_out_when_no_run_has_a_dual(tmp_path):
 
     train(toy_config(tmp_path / "sac", "algorithm=sac"))
     assert plot_dual([tmp_path / "sac"], tmp_path / "plots") is None
+
+
+def test_plot_refuses_a_run_without_csv_logs_instead_of_drawing_blank_figures(tmp_path, capsys):
+    (tmp_path / "run" / "logs" / "train").mkdir(parents=True)  # as a TensorBoard run leaves it
+    (tmp_path / "run" / "config.yaml").write_text("algorithm: sac_lag\nenv: RiskToy\n")
+    with pytest.raises(SystemExit):
+        plot_main([str(tmp_path / "run"), "--out", str(tmp_path / "plots")])
+    assert "has no CSV logs (logs/train/scalars)" in capsys.readouterr().err
+    assert not (tmp_path / "plots").exists()

@@ -272,6 +272,8 @@ def test_wandb_logs_offline_by_default(tmp_path):
     (record,) = (run_dir / "logs").rglob("offline-run-*/run-*.wandb")
     # The run file (wandb's protobuf records) holds every logged scalar by name.
     assert all(name in record.read_bytes() for name in (b"eval/episode_cost", b"train/updates", b"loss/loss_actor"))
+    # The resolved values reach wandb's config, so runs can be filtered by algorithm or threshold there.
+    assert b"threshold" in record.read_bytes() and b"cost_limit" in record.read_bytes()
 
 
 @pytest.mark.slow

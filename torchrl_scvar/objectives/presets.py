@@ -120,6 +120,17 @@ class Algorithm:
         return self.cost_critic is not None
 
 
+# gmm_ssac_plus's fixes of the toy study (ours), which gmm_ssac_measured keeps.
+_PLUS_OPTIONS = (
+    ("dual", "statewise"),
+    ("weight_floor", 0.02),
+    ("reseed_dead", True),
+    ("regression", "moments"),
+    ("nonnegative_loc", True),
+    ("positive_map", "abs"),
+    ("scvar_excess", True),
+)
+
 ALGORITHMS: dict[str, Algorithm] = {
     "sac": Algorithm("SAC without a cost term"),
     "sac_lag": Algorithm("SAC-Lag: scalar TD cost critic, expected cost", "scalar", "expectation"),
@@ -174,15 +185,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         "gmm",
         "scvar",
         alpha=0.5,
-        options=(
-            ("dual", "statewise"),
-            ("weight_floor", 0.02),
-            ("reseed_dead", True),
-            ("regression", "moments"),
-            ("nonnegative_loc", True),
-            ("positive_map", "abs"),
-            ("scvar_excess", True),
-        ),
+        options=_PLUS_OPTIONS,
     ),
     "gmm_ssac_measured": Algorithm(
         "ours, not the paper's: gmm_ssac_plus whose multiplier's scale is driven by the empirical CVaR_alpha of the "
@@ -191,17 +194,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         "gmm",
         "scvar",
         alpha=0.5,
-        options=(
-            ("dual", "statewise"),
-            ("weight_floor", 0.02),
-            ("reseed_dead", True),
-            ("regression", "moments"),
-            ("nonnegative_loc", True),
-            ("positive_map", "abs"),
-            ("scvar_excess", True),
-            ("dual_signal", "episode_risk"),
-            ("normalize_actor", True),
-        ),
+        options=(*_PLUS_OPTIONS, ("dual_signal", "episode_risk"), ("normalize_actor", True)),
     ),
 }
 

@@ -271,6 +271,12 @@ def main(argv=None) -> list[Path]:
     for run_dir in args.run_dirs:
         if not (run_dir / "config.yaml").is_file():
             parser.error(f"{run_dir} is not a run directory (no config.yaml)")
+        if not (run_dir / "logs" / "train" / "scalars").is_dir():
+            # The figures read the CSV logger's files; a TensorBoard or wandb run has none, and would plot blank.
+            parser.error(
+                f"{run_dir} has no CSV logs (logs/train/scalars): the figures read the CSV logger's files; "
+                "train with logger.backend=csv (the default), or read a TensorBoard run in TensorBoard"
+            )
     args.out.mkdir(parents=True, exist_ok=True)
     paths = [plot_curves(args.run_dirs, args.out), plot_training_cost_phases(args.run_dirs, args.out)]
     paths += [p for p in [plot_dual(args.run_dirs, args.out)] if p]
