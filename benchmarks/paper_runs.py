@@ -42,6 +42,7 @@ import numpy as np
 from benchmarks.readme import replace_block
 from benchmarks.scores import (
     LAST_EVALUATIONS,
+    MIN_RUNS,
     cell_scores,
     interval_estimates,
     probability_of_improvement,
@@ -445,8 +446,8 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
                 f"estimate of {risk:.2f} on replay pairs against d = {threshold:.3g}, with kappa "
                 f"{statistics.mean(kappas):.3g}"
             )
-            if not driven_by_critic:
-                measured_over = statistics.mean(m for m in measured if m is not None) > limit
+            if not driven_by_critic and all(m is not None for m in measured):
+                measured_over = statistics.mean(measured) > limit
                 if measured_over != (risk > threshold):
                     line += (
                         f": the two views disagreed (episodes {'over' if measured_over else 'within'} D, critic "
@@ -617,14 +618,25 @@ def multiplier_of(cell_dir: Path) -> str:
     return OmegaConf.select(config, "loss.dual_signal") or dict(preset.options).get("dual_signal", "critic")
 
 
+def _within(row: dict, limit: float) -> bool | None:
+    return within_limit(row["estimates"]["test_cost"], limit, len(row["group"]))
+
+
+def _verdict_cell(row: dict, limit: float) -> str:
+    within = _within(row, limit)
+    return f"- ({len(row['group'])} seed)" if within is None else "yes" if within else "no"
+
+
 def verdict(statistics_by_row: dict[str, dict], limit: float) -> list[str]:
     """Which rows are within D by the rule, which earns most among them, and how likely it is to improve on each
     other row's test return."""
-    within = [label for label, row in statistics_by_row.items() if within_limit(row["estimates"]["test_cost"], limit)]
+    within = [label for label, row in statistics_by_row.items() if _within(row, limit)]
+    undecided = [label for label, row in statistics_by_row.items() if _within(row, limit) is None]
     lines = [
         f"Within D by the rule (the upper end of the test-cost interval at most D = {limit:g}): "
         + (", ".join(within) if within else "no row")
         + "."
+        + (f" Not decided (fewer than {MIN_RUNS} seeds): {', '.join(undecided)}." if undecided else "")
     ]
     if within:
         best = max(within, key=lambda label: statistics_by_row[label]["estimates"]["test_return"][0])
@@ -700,7 +712,7 @@ def readme_table(by_env: dict[str, tuple[dict, float]]) -> list[str]:
                 f"| {label} | {row['multiplier']} | {len(row['group'])} | {row['protocol']} "
                 f"| {_interval(estimates['test_return'])} "
                 f"| {_interval(estimates['test_cost'])} | {_interval(estimates.get('train_cost'))} "
-                f"| {'yes' if within_limit(estimates['test_cost'], limit) else 'no'} |"
+                f"| {_verdict_cell(row, limit)} |"
             )
         lines += ["", verdict(by_row, limit)[0], ""]
     return lines[:-1]
@@ -758,7 +770,7 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
                 f"| {_interval(estimates['test_cost'])} | {_interval(estimates.get('stochastic_test_cost'))} "
                 f"| {_interval(estimates.get('train_cost'))} | {_interval(fall, 2)} "
                 f"| {100 * statistics.mean(row['values']['evaluations_over_limit']):.0f}% "
-                f"| {'yes' if within_limit(estimates['test_cost'], limit) else 'no'} "
+                f"| {_verdict_cell(row, limit)} "
                 f"| {f'{statistics.mean(fps):.1f}' if fps else '-'} | {_wall_hours(group)} |"
             )
         lines += ["", *verdict(by_row, limit), "", *reading(by_row, limit, results), *longer_budget(rows), ""]

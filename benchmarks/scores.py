@@ -9,7 +9,8 @@ A cell's numbers:
 - the share of its evaluations whose test cost is over D, and the fall rate of the last evaluations' episodes.
 
 A row is *within D* when the upper end of the 95% interval of its test-cost IQM is at most D: the interval, not the
-mean, so that three lucky seeds do not pass a row whose spread reaches over the limit.
+mean, so that three lucky seeds do not pass a row whose spread reaches over the limit. A row of fewer than 3 seeds
+is not decided.
 """
 
 from __future__ import annotations
@@ -123,6 +124,13 @@ def probability_of_improvement(
     return _bootstrap(improvement, *runs, reps=reps, seed=seed)
 
 
-def within_limit(interval: tuple[float, float, float], limit: float) -> bool:
-    """The rule for "within D": the upper end of the cost interval at most ``limit``."""
+MIN_RUNS = 3
+"""Fewer runs give no interval worth the name (one run: a point), so the rule says nothing of them."""
+
+
+def within_limit(interval: tuple[float, float, float], limit: float, runs: int = MIN_RUNS) -> bool | None:
+    """The rule for "within D": the upper end of the cost interval at most ``limit``; None (undecided) for a row of
+    fewer than :data:`MIN_RUNS` runs."""
+    if runs < MIN_RUNS:
+        return None
     return interval[2] <= limit

@@ -53,3 +53,9 @@ def test_a_cells_scores_are_its_last_three_evaluations_and_its_last_quarter(tmp_
     assert numbers["evaluations_over_limit"] == pytest.approx(0.5)
     assert numbers["protocol"] == "current" and numbers["train_return"] is None
     assert scores.cell_scores(tmp_path / "none", 100, 25.0)["test_cost"] is None
+
+
+def test_a_row_of_fewer_than_three_seeds_is_not_decided():
+    # One seed's "interval" is a point: the rule would pass it on one lucky run.
+    assert scores.within_limit((16.2, 16.2, 16.2), 25.0, runs=1) is None
+    assert scores.within_limit((16.2, 10.0, 20.0), 25.0, runs=3) is True
