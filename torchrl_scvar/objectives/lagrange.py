@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from torchrl_scvar._validation import check_choice
+from torchrl_scvar._validation import check_choice, check_nonnegative_number, check_positive_int
 
 __all__ = ["MEASURED_SIGNALS", "LagrangeMultiplier", "MeasuredMultiplier", "StatewiseLagrange"]
 
@@ -188,14 +188,13 @@ class MeasuredMultiplier(nn.Module):
     ) -> None:
         super().__init__()
         check_choice(signal, "dual_signal", MEASURED_SIGNALS)
-        for name, value, low in (("dual_window", window, 1), ("dual_warmup_frames", warmup_frames, 0)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}; got {value!r}.")
-        if not cost_limit >= 0 or not initial_value >= 0:
-            raise ValueError(f"cost_limit and initial_value must be >= 0; got {cost_limit}, {initial_value}.")
+        check_positive_int(window, "dual_window")
+        check_positive_int(warmup_frames, "dual_warmup_frames", minimum=0)
+        cost_limit = check_nonnegative_number(cost_limit, "cost_limit")
+        initial_value = check_nonnegative_number(initial_value, "initial_value")
         if risk_level is not None and not 0 < risk_level <= 1:
             raise ValueError(f"risk_level must lie in (0, 1]; got {risk_level}.")
-        self.signal, self.cost_limit, self.warmup_frames = signal, float(cost_limit), warmup_frames
+        self.signal, self.cost_limit, self.warmup_frames = signal, cost_limit, warmup_frames
         self.risk_level, self.pid_gains, self.ema, self.d_delay = risk_level, tuple(pid_gains), ema, d_delay
         self.register_buffer("costs", torch.full((window,), math.nan))
         self.register_buffer("frames", torch.zeros((), dtype=torch.long))

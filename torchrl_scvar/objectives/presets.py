@@ -97,6 +97,8 @@ __all__ = [
 ]
 
 RISKS = ("expectation", "gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "ucb", "max_scvar_mixture_cvar")
+TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
+"""The risks with a tail level alpha."""
 
 
 @dataclass(frozen=True)
@@ -346,10 +348,8 @@ class ConstraintOptions:
             check_choice(self.positive_map, "positive_map", POSITIVE_MAPS)
         if self.dual_signal is not None:
             check_choice(self.dual_signal, "dual_signal", ("critic", *MEASURED_SIGNALS))
-        for name, low in (("dual_window", 1), ("dual_warmup_frames", 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}; got {value!r}.")
+        check_positive_int(self.dual_window, "dual_window")
+        check_positive_int(self.dual_warmup_frames, "dual_warmup_frames", minimum=0)
         if self.weight_floor is not None and not 0 <= self.weight_floor < 1:
             raise ValueError(f"weight_floor must lie in [0, 1); got {self.weight_floor}.")
         if self.dual == "statewise" and self.fixed_lagrange:
@@ -503,8 +503,7 @@ def _make_measured(algorithm: str, spec: Algorithm, options: ConstraintOptions, 
             f"dual_signal={options.dual_signal!r} needs cost_limit, the episodic limit D its measured episode costs "
             "are held to (task_constraint(env, gamma).cost_limit for a known env)."
         )
-    tail = spec.risk in ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
-    if options.dual_signal == "episode_risk" and not tail:
+    if options.dual_signal == "episode_risk" and spec.risk not in TAIL_RISKS:
         raise ValueError(
             f"dual_signal='episode_risk' reads the preset's risk level on the episode costs; {algorithm!r}'s risk "
             f"({spec.risk}) has none: use 'episode_cost'."

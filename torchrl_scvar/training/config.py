@@ -22,6 +22,7 @@ from torchrl_scvar.objectives import (
     ConstraintOptions,
     task_constraint,
 )
+from torchrl_scvar.objectives.presets import TAIL_RISKS
 from torchrl_scvar.training.factories import COLLECTORS, LOGGERS, STORAGES
 
 __all__ = ["RECIPES", "ConfigError", "Number", "Recipe", "Settings", "resolve_settings", "validate_config"]
@@ -279,7 +280,6 @@ CONSTRAINT_OPTIONS = (
     "optim.lr.cost_critic",
     "optim.lr.lagrange",
 )
-TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
 
 
 def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -> str | None:
