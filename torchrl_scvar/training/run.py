@@ -360,14 +360,15 @@ class Run:
         self.log("train", statistics)
         rates = self._clock.tick(self.frames, self.updates)
         self.log("train", {**rates, "updates": self.updates})
-        kappa = diagnostics.get("kappa", None) if diagnostics is not None else None
+        # The dual weights on the bar: kappa, and a measured multiplier's lambda where it sets the scale.
+        duals = {key: diagnostics.get(key, None) if diagnostics is not None else None for key in ("kappa", "lambda")}
         self._progress.update(
             self.batch_frames,
             self._clock.phase(self.frames),
             rates,
             reward=statistics.get("episode_reward"),
             cost=statistics.get("episode_cost"),
-            kappa=None if kappa is None else kappa.item(),
+            **{key: None if value is None else value.item() for key, value in duals.items()},
         )
 
     def evaluate(self, policy) -> dict[str, float]:
