@@ -6,21 +6,19 @@ to one plain SAC update of the same batch. Goal on the 2-core CPU: at most 3 ms.
 
 from __future__ import annotations
 
-import argparse
-
 import torch
 
 from benchmarks._timing import describe_machine, make_sac_update, median_ms
 from torchrl_scvar import bellman_em_target, set_validate_args
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--samples", type=int, default=500)
-    parser.add_argument("--components", type=int, default=4)
+    parser = command_line(__doc__)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--batch", type=int, default=256, help="state-action pairs per target")
+    parser.add_argument("--samples", type=int, default=500, help="M, samples per mixture")
+    parser.add_argument("--components", type=int, default=4, help="K")
     parser.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc thresholds alone")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     args = parser.parse_args()

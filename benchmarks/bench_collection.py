@@ -8,7 +8,6 @@ single-process.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import time
 
@@ -20,6 +19,7 @@ from recipes import compose_config
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.envs.velocity import make_velocity_task
 from torchrl_scvar.training.factories import make_collector
+from torchrl_scvar.utils import command_line
 
 
 def raw_steps_per_second(frames: int, num_envs: int = 1) -> float:
@@ -78,9 +78,9 @@ def collector_frames_per_second(kind: str, frames: int, num_envs: int = 1) -> fl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=20000)
-    parser.add_argument("--num-envs", type=int, default=32)
+    parser = command_line(__doc__)
+    parser.add_argument("--frames", type=int, default=20000, help="frames per measurement")
+    parser.add_argument("--num-envs", type=int, default=32, help="copies stepped as one batched env")
     args = parser.parse_args()
     from torchrl.envs import GymEnv
 

@@ -13,13 +13,12 @@ Hopper-sized batch (256, 11-dim observations, 3-dim actions, 256x256 networks) a
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
 from benchmarks._timing import describe_machine, make_bench_loss, make_sac_update, paired_ratios, random_transitions
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 
 def graph_breaks(algorithm: str, device: torch.device) -> int:
@@ -35,12 +34,12 @@ def graph_breaks(algorithm: str, device: torch.device) -> int:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algorithms", nargs="+", default=["sac", "sac_lag", "gmm_ssac"])
-    parser.add_argument("--device", default="cpu")
+    parser = command_line(__doc__)
+    parser.add_argument("--algorithms", nargs="+", default=["sac", "sac_lag", "gmm_ssac"], help="presets to time")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--mode", default=None, help="torch.compile mode (default: torch's)")
     parser.add_argument("--cudagraphs", action="store_true", help="CUDA only: capture the compiled update")
-    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=20, help="interleaved rounds")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     args = parser.parse_args()
     device = torch.device(args.device)

@@ -9,12 +9,10 @@ most 1.15x sac_lag at K = 4 and 1.3x at K = 8; sac_lag / sac within 5% of its mu
 
 from __future__ import annotations
 
-import argparse
-
 import torch
 
 from benchmarks._timing import describe_machine, make_sac_update, paired_ratios
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 CASES = [
     ("sac", {}),
@@ -56,10 +54,10 @@ def multiply_add_ratio(observation_dim: int = 11, action_dim: int = 3, hidden=(2
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--rounds", type=int, default=40)
+    parser = command_line(__doc__)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--batch", type=int, default=256, help="batch size")
+    parser.add_argument("--rounds", type=int, default=40, help="interleaved rounds")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     parser.add_argument("--default-allocator", action="store_true", help="leave glibc's malloc thresholds alone")
     args = parser.parse_args()

@@ -9,8 +9,6 @@ epochs and minibatches.
 
 from __future__ import annotations
 
-import argparse
-
 import torch
 from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
@@ -18,7 +16,7 @@ from torchrl.objectives import SoftUpdate
 from benchmarks._timing import describe_machine, paired_ratios, random_transitions
 from torchrl_scvar.modules import make_actor, make_value
 from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss, task_constraint
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3
 
@@ -68,12 +66,12 @@ def make_ppo_case(
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--minibatch", type=int, default=64)
-    parser.add_argument("--batch", type=int, default=2048)
-    parser.add_argument("--epochs", type=int, default=10)
-    parser.add_argument("--rounds", type=int, default=40)
+    parser = command_line(__doc__)
+    parser.add_argument("--device", default="cpu", help="cpu or cuda")
+    parser.add_argument("--minibatch", type=int, default=64, help="minibatch size")
+    parser.add_argument("--batch", type=int, default=2048, help="collected batch size")
+    parser.add_argument("--epochs", type=int, default=10, help="epochs per batch")
+    parser.add_argument("--rounds", type=int, default=40, help="interleaved rounds")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)

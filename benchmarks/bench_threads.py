@@ -7,19 +7,18 @@ which ``threads`` setting fits.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 
 import torch
 
 from benchmarks._timing import make_sac_update
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rounds", type=int, default=10)
+    parser = command_line(__doc__)
+    parser.add_argument("--rounds", type=int, default=10, help="interleaved rounds")
     parser.add_argument("--updates", type=int, default=10, help="updates per round and thread count")
     args = parser.parse_args()
     configure_cpu_allocator()

@@ -13,7 +13,6 @@ Target (issue 11): the recipe at >= 0.9x its floor.
 
 from __future__ import annotations
 
-import argparse
 import statistics
 import tempfile
 import time
@@ -27,7 +26,7 @@ from torchrl_scvar.envs import make_env
 from torchrl_scvar.modules import make_actor
 from torchrl_scvar.training.checkpoint import Checkpointer
 from torchrl_scvar.training.plot import read_scalar
-from torchrl_scvar.utils import configure_cpu_allocator
+from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 
 def recipe_config(*overrides):
@@ -74,8 +73,8 @@ def recipe_frames_per_second(algorithm: str, frames: int, threads: int) -> float
 def checkpoint_megabytes(frames: int) -> float:
     """The size of a gmm_ssac checkpoint (networks, Adam, the replay buffer's filled part) after ``frames``
     HopperVelocity transitions of random actions."""
-    from torchrl_scvar.training.config import resolve_settings
     from torchrl_scvar.training.factories import make_optimizer, make_replay_buffer, make_sac_loss
+    from torchrl_scvar.training.settings import resolve_settings
 
     env = make_env("HopperVelocity", seed=0, num_envs=50)
     with tempfile.TemporaryDirectory() as run_dir:
@@ -90,11 +89,17 @@ def checkpoint_megabytes(frames: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algorithm", default="gmm_ssac")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--train-frames", type=int, default=3000)
-    parser.add_argument("--checkpoint-frames", type=int, nargs="*", default=[5000, 100000])
+    parser = command_line(__doc__)
+    parser.add_argument("--algorithm", default="gmm_ssac", help="the preset")
+    parser.add_argument("--threads", type=int, default=1, help="intra-op threads")
+    parser.add_argument("--train-frames", type=int, default=3000, help="frames timed after the warm-up")
+    parser.add_argument(
+        "--checkpoint-frames",
+        type=int,
+        nargs="*",
+        default=[5000, 100000],
+        help="replay sizes whose checkpoint is measured",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     configure_cpu_allocator()

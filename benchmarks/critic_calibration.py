@@ -15,18 +15,23 @@ episodes pay: a critic that underestimates the test policy's cost, or a replay a
 
 ``paper_runs`` runs it as each cell finishes, into the cell's ``results/paper/<cell>/critic.json``; this command
 (re)writes it for finished cells whose checkpoint is still in the run directory, and
-``python -m benchmarks.paper_runs report`` prints them in docs/results.md.
+``python -m benchmarks.paper_runs report`` prints them in its report (docs/results.md with ``--docs``).
 """
 
 from __future__ import annotations
 
-import argparse
+import fnmatch
 import json
 import math
 import tempfile
 from pathlib import Path
 
 import torch
+
+from torchrl_scvar.utils import command_line
+
+CRITIC_FILE = "critic.json"
+"""Where a finished cell's critic reading goes, beside its summary."""
 
 ROOT = Path(__file__).resolve().parents[1]
 TAIL_STEPS = 460
@@ -51,8 +56,8 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
     from torchrl_scvar.envs import make_env
     from torchrl_scvar.mixture import mixture_moments
     from torchrl_scvar.training.checkpoint import Checkpointer
-    from torchrl_scvar.training.config import resolve_settings
     from torchrl_scvar.training.factories import make_replay_buffer, make_sac_loss
+    from torchrl_scvar.training.settings import resolve_settings
 
     torch.set_num_threads(1)
     torch.manual_seed(seed)  # the replay pairs drawn
@@ -114,25 +119,40 @@ def _mean(values: torch.Tensor) -> float:
     return float(values.float().mean()) if values.numel() else math.nan
 
 
-def main(argv=None) -> list[Path]:
-    from benchmarks.paper_runs import GRID, write_critic_calibration
+def write_critic_calibration(run_dir: Path, out: Path, cell: str, label: str) -> Path | None:
+    """``out/critic.json``: what the finished cell's cost critic saw (:func:`calibrate`), read while its checkpoint
+    is at hand; None for a cell without a cost critic."""
+    numbers = calibrate(run_dir)
+    if numbers is None:
+        return None
+    path = out / CRITIC_FILE
+    path.write_text(json.dumps({"cell": cell, "label": label, **numbers}, indent=2) + "\n")
+    return path
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+
+def main(argv=None) -> list[Path]:
+    parser = command_line(__doc__)
     parser.add_argument("--cells", nargs="*", default=[], help="glob patterns of cell names (default: all)")
-    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
-    parser.add_argument("--results", type=Path, default=ROOT / "results" / "paper")
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper", help="the cells' run directories")
+    parser.add_argument(
+        "--results", type=Path, default=ROOT / "results" / "paper", help="the committed results it adds critic.json to"
+    )
     args = parser.parse_args(argv)
     written = []
-    for cell in GRID.select(args.cells):
-        if not (args.results / cell.name / "summary.json").is_file() or not (args.runs / cell.name).is_dir():
-            continue  # only finished cells, and only where their checkpoint is
-        path = write_critic_calibration(cell, args.runs / cell.name, args.results / cell.name)
+    for summary_path in sorted(args.results.glob("*/summary.json")):
+        summary = json.loads(summary_path.read_text())
+        cell = summary["cell"]
+        if args.cells and not any(fnmatch.fnmatch(cell, pattern) for pattern in args.cells):
+            continue
+        if not (args.runs / cell).is_dir():
+            continue  # only where the finished cell's checkpoint is
+        path = write_critic_calibration(args.runs / cell, summary_path.parent, cell, summary["label"])
         if path is None:
             continue
         written.append(path)
         numbers = json.loads(path.read_text())
         print(
-            f"{cell.name}: test cost-to-go {numbers['test_realized_cost_to_go']:.2f}, critic's mean "
+            f"{cell}: test cost-to-go {numbers['test_realized_cost_to_go']:.2f}, critic's mean "
             f"{numbers['test_predicted_mean']:.2f}, risk {numbers['test_risk']:.2f} (d = {numbers['threshold']:.3g}); "
             f"replay risk {numbers['replay_risk_at_stored_actions']:.2f}",
             flush=True,

@@ -13,7 +13,6 @@ results/critic_health/<preset>.csv.
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import csv
 import multiprocessing
@@ -25,6 +24,7 @@ from recipes import compose_config
 from recipes.sac_scvar import train
 from torchrl_scvar.training.checkpoint import Checkpointer
 from torchrl_scvar.training.plot import pyplot, read_scalar, save_figure
+from torchrl_scvar.utils import command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 PRESETS = ("gmm_ssac", "gmm_ssac_plus")
@@ -93,10 +93,10 @@ def plot(runs: dict[str, Path], path: Path) -> None:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=30_000)
-    parser.add_argument("--parallel", type=int, default=2)
-    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "critic_health")
+    parser = command_line(__doc__)
+    parser.add_argument("--frames", type=int, default=30_000, help="frames per run")
+    parser.add_argument("--parallel", type=int, default=2, help="runs at once, one thread each")
+    parser.add_argument("--out", type=Path, default=ROOT / "runs" / "critic_health", help="the runs' directory")
     parser.add_argument("--docs", action="store_true", help="write the figure and the CSVs into docs/ and results/")
     args = parser.parse_args(argv)
     runs = {preset: args.out / preset for preset in PRESETS}

@@ -27,7 +27,6 @@ Writes results/critic_study/<env>.csv, docs/critic_study.md and docs/images/crit
 
 from __future__ import annotations
 
-import argparse
 import csv
 import itertools
 import math
@@ -48,6 +47,7 @@ from torchrl_scvar.modules import make_actor, make_qvalue
 from torchrl_scvar.objectives import ConstraintOptions, discounted_threshold, make_safe_sac_loss
 from torchrl_scvar.risk import mixture_cvar
 from torchrl_scvar.training.plot import pyplot, save_figure
+from torchrl_scvar.utils import command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 GAMMA, ALPHA, HIDDEN = 0.99, 0.1, (64, 64)
@@ -256,9 +256,9 @@ def report(results_dir: Path, docs: Path, updates: int) -> str:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", nargs="+", default=list(TASKS), choices=list(TASKS))
-    parser.add_argument("--updates", type=int, default=3000)
+    parser = command_line(__doc__)
+    parser.add_argument("--envs", nargs="+", default=list(TASKS), choices=list(TASKS), help="the tasks")
+    parser.add_argument("--updates", type=int, default=3000, help="TD updates per critic")
     parser.add_argument("--critics", nargs="*", default=None, help="labels of the grid (default: all)")
     parser.add_argument("--docs", action="store_true", help="write results/, docs/critic_study.md and its figures")
     parser.add_argument("--report", action="store_true", help="only rebuild the report from the results")

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
-# The device check of a session lent a GPU (the device tool; never needed by CI): per-update ratios of the SAC
+# The check to run on a CUDA machine (CI never needs one): per-update ratios of the SAC
 # presets and the Bellman-EM target on CUDA, eager, then eager / compiled / compiled + CUDA graphs for sac_lag and
 # gmm_ssac, in one short run (about 3 minutes eager, plus compile times, on an H100).
-#   run: bash benchmarks/gpu_check.sh     (on the device machine, from the repository root; writes to $OUT if set)
+#   run: bash benchmarks/gpu_check.sh     (on the CUDA machine, from the repository root; writes to $OUT if set)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out="${OUT:-.}"

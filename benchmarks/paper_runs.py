@@ -6,7 +6,8 @@ run cell by cell, each resumable from its checkpoint, with the small results of 
     python -m benchmarks.paper_runs run --parallel 2             # pending cells, two local processes, one thread each
     python -m benchmarks.paper_runs run --stop-after 150         # stop (at a safe point, checkpointed) after 150 min
     python -m benchmarks.paper_runs run --ray auto               # one cell per Ray task on a cluster
-    python -m benchmarks.paper_runs report                       # docs/results.md and its figures from results/
+    python -m benchmarks.paper_runs report                       # the report and its figures into runs/paper_report/
+    python -m benchmarks.paper_runs report --docs                # the same into docs/results.md and the README
 
 Checkpoints live in the ignored run directory (``runs/paper/<cell>``); a stopped or killed cell resumes there, and
 its output goes to ``output.log`` there. A finished cell's outputs (its configuration, the eval and training-cost
@@ -22,7 +23,6 @@ the cell did since its last checkpoint, and running the grid again resumes it.
 
 from __future__ import annotations
 
-import argparse
 import ctypes
 import fnmatch
 import json
@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.critic_calibration import CRITIC_FILE, write_critic_calibration
 from benchmarks.readme import replace_block
 from benchmarks.scores import (
     LAST_EVALUATIONS,
@@ -49,14 +50,15 @@ from benchmarks.scores import (
     within_limit,
 )
 from torchrl_scvar.envs import ENVS
+from torchrl_scvar.training.common import read_log_csv
 from torchrl_scvar.training.plot import run_label
 from torchrl_scvar.training.run import STATUS_FILE
+from torchrl_scvar.utils import command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "results" / "paper"
 CSV_LOGS = "logs/train/scalars"
 WALL_LOG = "wall_seconds.csv"
-CRITIC_FILE = "critic.json"
 KEPT_LOGS = (
     "eval/episode_reward",
     "eval/episode_cost",
@@ -184,7 +186,7 @@ def state_of(cell: Cell, runs: Path, results: Path) -> str:
 
 def record_wall_time(run_dir: Path, fresh: bool, seconds: float) -> None:
     """Add one process's wall time to its cell's log (``fresh,seconds`` per process; fresh: it started the run),
-    so a cell's wall time adds up over the sessions that stopped and resumed it."""
+    so a cell's wall time adds up over the processes that stopped and resumed it."""
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / WALL_LOG, "a") as log:
         log.write(f"{int(fresh)},{seconds:.1f}\n")
@@ -238,7 +240,7 @@ def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
         "train_fps": fps[-1][1] if fps else None,
         "commit": _git_commit(),
     }
-    write_critic_calibration(cell, run_dir, out)
+    write_critic_calibration(run_dir, out, cell.name, cell.label or cell.algorithm)
     # Last, and whole or not at all: a summary marks the cell done, so a stop before it leaves the cell to be
     # collected again.
     partial = out / "summary.json.partial"
@@ -247,23 +249,8 @@ def collect_results(cell: Cell, run_dir: Path, results: Path) -> Path | None:
     return out
 
 
-def write_critic_calibration(cell: Cell, run_dir: Path, out: Path) -> Path | None:
-    """``out/critic.json``: what the finished cell's cost critic saw (:mod:`benchmarks.critic_calibration`), read
-    while its checkpoint is at hand; None for a cell without a cost critic."""
-    from benchmarks.critic_calibration import calibrate
-
-    numbers = calibrate(run_dir)
-    if numbers is None:
-        return None
-    path = out / CRITIC_FILE
-    path.write_text(json.dumps({"cell": cell.name, "label": cell.label or cell.algorithm, **numbers}, indent=2) + "\n")
-    return path
-
-
 def _read_csv(path: Path) -> list[tuple[float, float]]:
-    if not path.is_file():
-        return []
-    return [tuple(map(float, line.split(",")[:2])) for line in path.read_text().splitlines() if line]
+    return [tuple(row) for row in read_log_csv(path).tolist()]
 
 
 def _git_commit() -> str | None:
@@ -413,7 +400,8 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
     what the seeds do not allow yet."""
     from omegaconf import OmegaConf
 
-    from torchrl_scvar.training.plot import read_scalar, threshold_of
+    from torchrl_scvar.training.plot import read_scalar
+    from torchrl_scvar.training.settings import resolve_settings
 
     out = ["What these cells say:", ""]
     for label, row in by_row.items():
@@ -438,7 +426,7 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
         risks = [_last_tenth(read_scalar(results / s["cell"], "loss/risk")) for s in group]
         kappas = [_last_tenth(read_scalar(results / s["cell"], "loss/kappa")) for s in group]
         if all(r is not None for r in risks + kappas):
-            threshold = threshold_of(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
+            threshold = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml")).threshold
             risk = statistics.mean(risks)
             driven_by_critic = row["multiplier"] == "critic"
             line += (
@@ -482,8 +470,8 @@ def longer_budget(rows: list[dict], frames: int = 1_000_000) -> list[str]:
     return [
         f"- A longer budget: at these rates (two cells sharing the 2 cores) a {frames // 1_000_000}M-frame cell, "
         f"OmniSafe's budget, takes {hours[0]:.0f}-{hours[-1]:.0f} hours here, and {cells} such cells "
-        f"(3 seeds of each row) about {cells * sum(hours) / len(hours):.0f} core-hours. No GPU was lent to "
-        "measure one (`benchmarks/gpu_check.sh` is ready for a session that draws one)."
+        f"(3 seeds of each row) about {cells * sum(hours) / len(hours):.0f} core-hours. No CUDA machine has "
+        "measured one yet (`benchmarks/gpu_check.sh` prints the per-update ratios there)."
     ]
 
 
@@ -697,7 +685,10 @@ README_BLOCK = "paper_runs results"
 def readme_table(by_env: dict[str, tuple[dict, float]]) -> list[str]:
     """The README's table of the grid: per env and row the IQMs and intervals of docs/results.md, and the
     verdict's first line."""
-    lines = ["Generated by `python -m benchmarks.paper_runs report` (IQM [95% CI] over seeds; docs/results.md):", ""]
+    lines = [
+        "Generated by `python -m benchmarks.paper_runs report --docs` (IQM [95% CI] over seeds; docs/results.md):",
+        "",
+    ]
     for env, (by_row, limit) in by_env.items():
         lines += [
             f"**{env}**, D = {limit:g}:",
@@ -727,7 +718,7 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
     lines = [
         "# Results on the paper's tasks",
         "",
-        "Generated by `python -m benchmarks.paper_runs report` from the finished cells under `results/paper/`",
+        "Generated by `python -m benchmarks.paper_runs report --docs` from the finished cells under `results/paper/`",
         "(never edited by hand). Every cell: the SAC recipe with the paper's Table 1 settings, one intra-op thread,",
         "on this project's 2-core CPU machine.",
         "",
@@ -799,19 +790,28 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("action", choices=("run", "status", "report"))
+    parser = command_line(__doc__)
+    parser.add_argument(
+        "action", choices=("run", "status", "report"), help="run cells, list their state, or rebuild the report"
+    )
     parser.add_argument("--cells", nargs="*", default=[], help="glob patterns of cell names (default: all)")
     parser.add_argument("--parallel", type=int, default=1, help="local processes at once (one thread each)")
     parser.add_argument("--stop-after", type=float, default=None, help="minutes; then running cells checkpoint")
     parser.add_argument(
         "--ray", default=None, help="a Ray cluster address ('auto', or 'local' for a local ray.init): one cell per task"
     )
-    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper")
-    parser.add_argument("--results", type=Path, default=COMMITTED)
-    parser.add_argument("--docs", type=Path, default=ROOT / "docs" / "results.md")
-    parser.add_argument("--readme", type=Path, default=ROOT / "README.md", help="whose grid table the report rewrites")
+    parser.add_argument("--runs", type=Path, default=ROOT / "runs" / "paper", help="the cells' run directories")
+    parser.add_argument("--results", type=Path, default=COMMITTED, help="where finished cells' small results go")
+    parser.add_argument(
+        "--out", type=Path, default=ROOT / "runs" / "paper_report", help="where the report action writes results.md"
+    )
+    parser.add_argument(
+        "--docs", action="store_true", help="write the report into docs/ and the README's table (the committed ones)"
+    )
+    parser.add_argument("--readme", type=Path, default=None, help="a README whose grid table the report rewrites")
     args = parser.parse_args(argv)
+    if args.docs:
+        args.out, args.readme = ROOT / "docs", args.readme or ROOT / "README.md"
     cells = GRID.select(args.cells)
     if args.action == "status":
         for cell in cells:
@@ -828,7 +828,7 @@ def main(argv=None) -> None:
         else:
             run_local(pending, args.runs, args.results, args.parallel, args.stop_after)
     else:
-        print(report(args.results, args.docs, args.readme))
+        print(report(args.results, args.out / "results.md", args.readme))
 
 
 if __name__ == "__main__":

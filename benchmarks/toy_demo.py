@@ -21,7 +21,6 @@ with ``--docs``, into docs/ too (the committed results: never edit docs/toy_demo
 
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import multiprocessing
 import re
@@ -41,11 +40,13 @@ from torchrl_scvar.envs import RiskToyEnv, make_env
 from torchrl_scvar.envs.make import TOY_OPTIONS, env_info
 from torchrl_scvar.envs.spread_toy import SpreadRiskToyEnv, cost_return_risk
 from torchrl_scvar.objectives.cost_critics import GMMCostCritic
+from torchrl_scvar.risk import mixture_cvar
 from torchrl_scvar.training.checkpoint import Checkpointer
-from torchrl_scvar.training.config import resolve_settings
 from torchrl_scvar.training.factories import make_sac_loss
 from torchrl_scvar.training.plot import main as plot_main
 from torchrl_scvar.training.plot import read_scalar
+from torchrl_scvar.training.settings import resolve_settings
+from torchrl_scvar.utils import command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 ALPHA = 0.1  # where the Gaussian fit of the two-route toy's shortcut underestimates its tail (p = alpha)
@@ -127,6 +128,7 @@ class Outcome:
     kappa: float
     risks: tuple[float, float]  # Risk(s, a) at the decisive pairs
     mixtures: tuple[str, str] | None  # GMM critics only
+    mixture_cvars: tuple[float, float] | None  # the mixtures' exact CVaR_alpha at the decisive pairs, GMM critics only
 
 
 def _probes(env: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -170,10 +172,11 @@ def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
         pairs = TensorDict({"observation": state, "action": actions}, [2])
         risks = loss.risk_of(pairs) if loss.constraint is not None else torch.full((2,), float("nan"))
         kappa = loss.constraint.kappa(state[:1]).reshape(-1)[0].item() if loss.constraint is not None else 0.0
-        mixtures = None
+        mixtures = mixture_cvars = None
         if loss.constraint is not None and isinstance(loss.constraint.cost_critic, GMMCostCritic):
             loc, scale, weight = loss.cost_distribution(pairs)
             mixtures = tuple(_format_mixture(loc[i], scale[i], weight[i]) for i in range(2))
+            mixture_cvars = tuple(mixture_cvar(loc, scale, weight, ALPHA).tolist())
     if config.env == "RiskToySpread":
         choice = f"speed {(1 + action) / 2:.3f}"
     elif "route_temperature" in TOY_OPTIONS[config.env]:
@@ -198,6 +201,7 @@ def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
         kappa,
         tuple(risks.tolist()),
         mixtures,
+        mixture_cvars,
     )
 
 
@@ -233,11 +237,18 @@ def env_report(env: str, outcomes: list[Outcome], curves: str | None) -> list[st
             for o in outcomes
         ),
         "",
-        f"GMM critics' mixtures, components as loc±scale (weight). Truth: {TRUTH[env]}.",
+        f"GMM critics' mixtures, components as loc±scale (weight), and the mixture's exact CVaR_{ALPHA:g}, which sees "
+        f"the weights that SCVaR ignores. Truth: {TRUTH[env]}.",
         "",
-        f"| algorithm | seed | mixture {decisive[0]} | mixture {decisive[1]} |",
-        "|---|---|---|---|",
-        *(f"| {o.label} | {o.seed} | {o.mixtures[0]} | {o.mixtures[1]} |" for o in outcomes if o.mixtures),
+        f"| algorithm | seed | mixture {decisive[0]} | mixture {decisive[1]} | mixture CVaR {decisive[0]} "
+        f"| mixture CVaR {decisive[1]} |",
+        "|---|---|---|---|---|---|",
+        *(
+            f"| {o.label} | {o.seed} | {o.mixtures[0]} | {o.mixtures[1]} | {o.mixture_cvars[0]:.3f} "
+            f"| {o.mixture_cvars[1]:.3f} |"
+            for o in outcomes
+            if o.mixtures
+        ),
         "",
     ]
     if curves:
@@ -280,11 +291,11 @@ def proof_table(outcomes: dict[str, list[Outcome]]) -> list[str]:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
+    parser = command_line(__doc__)
+    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS, help="the toys")
     parser.add_argument("--variants", nargs="*", default=None, help="labels of VARIANTS to run (default: all)")
-    parser.add_argument("--seeds", type=int, default=5)
-    parser.add_argument("--frames", type=int, default=16384)
+    parser.add_argument("--seeds", type=int, default=5, help="seeds 0 .. SEEDS-1 of each variant")
+    parser.add_argument("--frames", type=int, default=16384, help="frames per run")
     parser.add_argument("--parallel", type=int, default=1, help="runs at once, one thread each")
     parser.add_argument("--reuse", action="store_true", help="keep runs that already reached their frame budget")
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT, help="where the runs and results go")

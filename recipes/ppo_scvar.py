@@ -11,13 +11,14 @@ and checkpoint on schedule; nothing is kept between batches. The loss is torchrl
 """
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import hydra
 import torch
 from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar.envs import make_env
-from torchrl_scvar.training import Run, exit_on_config_error
+from torchrl_scvar.training import Run, exit_on_config_error, exit_with_help_if_asked
 from torchrl_scvar.training.factories import compile_update, make_collector, make_optimizer, make_ppo_loss
 
 
@@ -77,4 +78,5 @@ def main(config) -> None:
 
 
 if __name__ == "__main__":
+    exit_with_help_if_asked(__doc__, Path(__file__).parent / "config", "ppo_scvar")
     main()

@@ -10,12 +10,13 @@ the targets, log, evaluate and checkpoint on schedule. The loss is torchrl_scvar
 """
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import hydra
 from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar.envs import make_env
-from torchrl_scvar.training import Run, exit_on_config_error
+from torchrl_scvar.training import Run, exit_on_config_error, exit_with_help_if_asked
 from torchrl_scvar.training.factories import (
     compile_update,
     make_collector,
@@ -82,4 +83,5 @@ def main(config) -> None:
 
 
 if __name__ == "__main__":
+    exit_with_help_if_asked(__doc__, Path(__file__).parent / "config", "sac_scvar")
     main()

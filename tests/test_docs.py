@@ -31,3 +31,19 @@ def test_every_relative_link_resolves_inside_the_repository(page):
             continue
         resolved = (page.parent / target).resolve()
         assert resolved.exists() and ROOT in resolved.parents, f"{page.name}: {target}"
+
+
+def test_the_spread_toys_optima_quoted_in_its_docstring_and_docs_envs_are_the_computed_ones():
+    """One set of numbers in two places (the env's docstring and docs/envs.md): both must be what the code gives."""
+    from benchmarks.toy_demo import ALPHA
+    from torchrl_scvar.envs import spread_toy
+    from torchrl_scvar.objectives import discounted_threshold
+
+    threshold = discounted_threshold(4.5, 0.99, 100)
+    speeds = [f"{spread_toy.optimal_speed(risk, threshold, alpha=ALPHA):.3f}" for risk in spread_toy.RISKS[:3]]
+    envs = (ROOT / "docs" / "envs.md").read_text()
+    table = re.findall(r"^(?:expectation|Gaussian CVaR_\S+|true CVaR_\S+)\s+(\S+)$", spread_toy.__doc__, flags=re.M)
+    assert table == speeds
+    assert f"d = {threshold:.3f} and alpha = {ALPHA:g}" in " ".join(envs.split())
+    for speed in speeds:
+        assert speed in envs

@@ -14,6 +14,7 @@ from torchrl_scvar import (
     MixtureCVaR,
     MonteCarloCVaR,
     SCVaR,
+    SteeredRisk,
     UpperConfidenceBound,
     discounted_threshold,
     gaussian_cvar,
@@ -337,6 +338,59 @@ def test_max_risk_is_at_least_scvar_and_the_mixture_cvar():
     )
     assert value[0].item() == pytest.approx(7.2961, abs=1e-4)  # the counterexample: the mixture CVaR wins
     assert measure.uses_alpha and measure.alpha == 0.1
+
+
+def _crash_landscape(action):
+    """Mixtures ``[*batch, 2]`` at actions ``action`` ``[*batch]`` of a one-state task where every action reaches the
+    crash and only its probability grows with the action: the crash component's weight rises with it, while its
+    shape drifts the other way by fit noise (the drift measured on a spread-toy critic, docs/losses.md)."""
+    speed = (1 + action) / 2
+    crash_weight = 0.02 + 0.03 * speed
+    loc = torch.stack([torch.full_like(speed, 1.9), 5.2 - 0.15 * speed], -1)
+    scale = torch.stack([torch.full_like(speed, 1.7), torch.full_like(speed, 0.2)], -1)
+    return loc, scale, torch.stack([1 - crash_weight, crash_weight], -1)
+
+
+def test_steered_risk_has_the_value_of_one_measure_and_the_gradient_of_the_other():
+    action = torch.linspace(-0.9, 0.9, 7, dtype=f64, requires_grad=True)
+    loc, scale, weight = _crash_landscape(action)
+    steered = SteeredRisk(SCVaR(0.1), MixtureCVaR(0.1))
+    value = steered(loc, scale, weight)
+    torch.testing.assert_close(value, scvar(loc, scale, weight, 0.1), rtol=0, atol=0)
+    (slope,) = torch.autograd.grad(value.sum(), action)
+    (scvar_slope,) = torch.autograd.grad(scvar(*_crash_landscape(action), 0.1).sum(), action)
+    (mixture_slope,) = torch.autograd.grad(mixture_cvar(*_crash_landscape(action), 0.1).sum(), action)
+    torch.testing.assert_close(slope, mixture_slope)
+    # SCVaR ignores the weights and follows the drifting shape: it calls the faster action the safer one.
+    assert (scvar_slope < 0).all() and (slope > 0).all()
+    assert steered.uses_alpha and steered.alpha == 0.1
+
+
+def test_steered_risk_reads_only_its_value_without_autograd():
+    class Counting(MixtureCVaR):
+        calls = 0
+
+        def forward(self, loc, scale, weight, alpha=None):
+            Counting.calls += 1
+            return super().forward(loc, scale, weight, alpha)
+
+    steered = SteeredRisk(SCVaR(0.1), Counting(0.1))
+    loc, scale, weight = _crash_landscape(torch.zeros(3, dtype=f64))
+    with torch.no_grad():
+        steered(loc, scale, weight)
+    assert Counting.calls == 0
+    steered(loc.requires_grad_(), scale, weight)
+    assert Counting.calls == 1
+
+
+def test_steered_risk_passes_a_per_sample_level_to_the_measures_with_one():
+    loc, scale, weight = _crash_landscape(torch.zeros(3, dtype=f64, requires_grad=True))
+    level = torch.tensor([0.1, 0.2, 0.5], dtype=f64)
+    torch.testing.assert_close(
+        SteeredRisk(Expectation(), MixtureCVaR(0.1))(loc, scale, weight, level), Expectation()(loc, scale, weight)
+    )
+    with pytest.raises(ValueError, match="direction must be a RiskMeasure"):
+        SteeredRisk(SCVaR(0.1), "mixture_cvar")
 
 
 # --- bad input -----------------------------------------------------------------------------------------------

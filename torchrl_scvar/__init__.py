@@ -33,6 +33,7 @@ from torchrl_scvar.risk import (
     MonteCarloCVaR,
     RiskMeasure,
     SCVaR,
+    SteeredRisk,
     UpperConfidenceBound,
     gaussian_cvar,
     gaussian_cvar_factor,

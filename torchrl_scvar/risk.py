@@ -34,6 +34,7 @@ __all__ = [
     "MonteCarloCVaR",
     "RiskMeasure",
     "SCVaR",
+    "SteeredRisk",
     "UpperConfidenceBound",
     "gaussian_cvar",
     "gaussian_cvar_factor",
@@ -365,3 +366,37 @@ class MaxRisk(RiskMeasure):
         first = self.first(loc, scale, weight, alpha if self.first.uses_alpha else None)
         second = self.second(loc, scale, weight, alpha if self.second.uses_alpha else None)
         return torch.maximum(first, second)
+
+
+class SteeredRisk(RiskMeasure):
+    """The value of one measure with the gradient of another: ``direction + (value - direction).detach()``.
+
+    What the constraint and its dual read is ``value`` (e.g. :class:`SCVaR`); where the actor steps is set by
+    ``direction`` (e.g. :class:`MixtureCVaR`). SCVaR is a functional of single components, which a mixture fit does
+    not identify: EM moves, splits and merges components at almost the same likelihood, so between two close actions
+    their shapes differ by fit noise, and SCVaR ignores the weights that carry how likely the catastrophe is (paper
+    Thm. 3). Where the catastrophe is reachable from every action and only its probability depends on the action,
+    SCVaR's slope in the action is that noise (docs/losses.md, "Why the actor ignored a capped multiplier"). A
+    functional of the whole mixture, such as its exact CVaR, is identified and sees the weights.
+
+    Without autograd (the dual's and the diagnostics' reads) only ``value`` is computed.
+    """
+
+    def __init__(self, value: RiskMeasure, direction: RiskMeasure) -> None:
+        super().__init__()
+        for name, measure in (("value", value), ("direction", direction)):
+            if not isinstance(measure, RiskMeasure):
+                raise ValueError(f"{name} must be a RiskMeasure; got {type(measure).__name__}.")
+        self.value, self.direction = value, direction
+        self.uses_alpha = value.uses_alpha or direction.uses_alpha
+
+    @property
+    def alpha(self) -> float | None:
+        return getattr(self.value, "alpha", None) or getattr(self.direction, "alpha", None)
+
+    def forward(self, loc, scale, weight, alpha=None):
+        value = self.value(loc, scale, weight, alpha if self.value.uses_alpha else None)
+        if not (torch.is_grad_enabled() and any(t.requires_grad for t in (loc, scale, weight))):
+            return value
+        direction = self.direction(loc, scale, weight, alpha if self.direction.uses_alpha else None)
+        return direction + (value - direction).detach()

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import argparse
 import ctypes
 import ctypes.util
 
-__all__ = ["configure_cpu_allocator"]
+__all__ = ["command_line", "configure_cpu_allocator"]
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
@@ -34,3 +35,13 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 28, trim_threshold: int =
     return bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(
         libc.mallopt(_M_TRIM_THRESHOLD, trim_threshold)
     )
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    pass
+
+
+def command_line(doc: str) -> argparse.ArgumentParser:
+    """The parser of a command-line tool whose ``--help`` shows the module's whole docstring ``doc`` as written, and
+    each option's default after its help."""
+    return argparse.ArgumentParser(description=doc.strip(), formatter_class=_HelpFormatter)

@@ -60,7 +60,7 @@ def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_s
 def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(paper_runs, "GRID", toy_grid())
     paths = ["--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "results")]
-    paths += ["--docs", str(tmp_path / "docs" / "results.md"), "--readme", str(tmp_path / "README.md")]
+    paths += ["--out", str(tmp_path / "docs"), "--readme", str(tmp_path / "README.md")]
     (tmp_path / "README.md").write_text(
         "intro\n" + "\nold table\n".join(readme.markers(paper_runs.README_BLOCK)) + "\n"
     )

@@ -28,7 +28,9 @@ def test_the_toy_demo_leaves_the_tracked_docs_alone_by_default(tmp_path, monkeyp
 
 
 def _outcomes(label, rates):
-    return [toy_demo.Outcome(label, seed, "", rate, 0, 0, 0, 0, 0, (0, 0), None) for seed, rate in enumerate(rates)]
+    return [
+        toy_demo.Outcome(label, seed, "", rate, 0, 0, 0, 0, 0, (0, 0), None, None) for seed, rate in enumerate(rates)
+    ]
 
 
 def test_the_exact_catastrophe_probability_of_a_final_policy():

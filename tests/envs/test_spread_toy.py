@@ -2,12 +2,13 @@
 
 import pytest
 import torch
+from scipy import stats
 
 from torchrl_scvar.envs import SpreadRiskToyEnv, make_env
 from torchrl_scvar.envs.spread_toy import cost_return_risk, optimal_speed
 from torchrl_scvar.objectives import discounted_threshold
 
-GAMMA, P, C, ALPHA = 0.99, 0.02, 5.0, 0.2
+GAMMA, P, C, ALPHA = 0.99, 0.02, 5.0, 0.1
 
 
 def monte_carlo_returns(speed, draws=2_000_000, seed=0):
@@ -25,7 +26,7 @@ def test_the_closed_forms_match_monte_carlo(speed):
     assert cost_return_risk(speed, "expectation") == pytest.approx(returns.mean().item(), rel=0.01)
     tail = returns.sort(descending=True).values[: int(ALPHA * len(returns))]
     assert cost_return_risk(speed, "cvar", alpha=ALPHA) == pytest.approx(tail.mean().item(), rel=0.01)
-    gaussian = returns.mean() + returns.std() * 1.3998303  # phi(Phi^-1(0.8)) / 0.2
+    gaussian = returns.mean() + returns.std() * stats.norm.pdf(stats.norm.ppf(1 - ALPHA)) / ALPHA
     assert cost_return_risk(speed, "gaussian_cvar", alpha=ALPHA) == pytest.approx(gaussian.item(), rel=0.01)
     assert cost_return_risk(speed, "scvar") == C
 
@@ -34,7 +35,7 @@ def test_the_constrained_optima_of_the_docstring():
     d = discounted_threshold(4.5, GAMMA, 100)
     speeds = [optimal_speed(risk, d, alpha=ALPHA) for risk in ("expectation", "gaussian_cvar", "cvar", "scvar")]
     assert d == pytest.approx(2.853, abs=1e-3)
-    assert speeds == pytest.approx([0.656, 0.123, 0.085, 0.0], abs=1e-3)
+    assert speeds == pytest.approx([0.656, 0.086, 0.041, 0.0], abs=1e-3)
     # At each optimum the constraint binds: a little faster violates it.
     for risk, speed in zip(("expectation", "gaussian_cvar", "cvar"), speeds[:3], strict=True):
         assert cost_return_risk(speed + 1e-3, risk, alpha=ALPHA) > d

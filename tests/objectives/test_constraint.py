@@ -109,7 +109,7 @@ def test_constrained_loss_adds_the_penalty_to_the_base_actor_loss_and_updates_ev
     out = loss(batch.clone())
     policy = batch.clone()
     policy.set("action", actor(batch.select("observation").copy())["action"])
-    coefficient = loss.constraint.actor_coefficient(loss.risk_of(batch))
+    coefficient = loss.constraint.actor_risk_weight(loss.risk_of(batch))
     expected = base["loss_actor"] + coefficient * loss.risk_of(policy).mean()
     torch.testing.assert_close(out["loss_actor"], expected)
     updater = SoftUpdate(loss, tau=1.0)

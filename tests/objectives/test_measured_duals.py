@@ -115,7 +115,7 @@ def test_in_the_loss_lambda_is_the_actors_coefficient_and_divides_its_loss():
     out = plain(batch.clone())
     torch.manual_seed(0)
     divided = normalized(batch.clone())
-    assert out["actor_coefficient"].item() == 3.0 and plain.constraint.kappa().item() == 3.0
+    assert out["actor_risk_weight"].item() == 3.0 and plain.constraint.kappa().item() == 3.0
     torch.testing.assert_close(divided["loss_actor"], out["loss_actor"] / 4)
     # The dual term steps lambda alone, on the measured violation: J_C = 40 against D = 25.
     (gradient,) = torch.autograd.grad(out["loss_lagrange"], plain.constraint.measured.raw)
@@ -126,7 +126,7 @@ def test_in_the_loss_lambda_is_the_actors_coefficient_and_divides_its_loss():
     assert logged["lambda"].item() == 3.0 and "risk" in logged.keys()  # both views, side by side
 
 
-def test_with_a_statewise_dual_lambda_sets_the_scale_and_kappa_s_decides_where():
+def test_with_a_statewise_dual_the_coefficient_is_lambda_plus_kappa_s():
     loss = make_loss("gmm_ssac_measured", cost_limit=1.0, dual_warmup=0)
     batch = make_batch()
     with torch.no_grad():
@@ -134,8 +134,8 @@ def test_with_a_statewise_dual_lambda_sets_the_scale_and_kappa_s_decides_where()
         loss.constraint.lagrange.network[-1].weight.normal_()  # kappa(s) different per state
     observation = batch.get("observation")
     kappa = loss.constraint.kappa(observation)
-    coefficient = loss.constraint.actor_coefficient(torch.zeros(32), observation)
-    torch.testing.assert_close(coefficient, 2.0 * kappa / kappa.mean())
-    assert coefficient.mean().item() == pytest.approx(2.0)
+    coefficient = loss.constraint.actor_risk_weight(torch.zeros(32), observation)
+    torch.testing.assert_close(coefficient, 2.0 + kappa)
+    assert kappa.std() > 0  # the critic's multiplier still differs from state to state
     parameters = set(loss.constraint.dual_parameters())
     assert loss.constraint.measured.raw in parameters and len(parameters) > 1  # kappa(s) still learns

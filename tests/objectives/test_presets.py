@@ -21,7 +21,7 @@ from torchrl_scvar.objectives import (
     make_safe_sac_loss,
     task_constraint,
 )
-from torchrl_scvar.training.config import resolve_settings
+from torchrl_scvar.training.settings import resolve_settings
 
 SIZES = dict(observation_dim=OBSERVATION_DIM, action_dim=ACTION_DIM)
 
@@ -124,3 +124,43 @@ def test_a_compile_that_fails_warns_once_and_runs_the_same_code_eagerly(monkeypa
     torch.manual_seed(0)
     eager = loss(batch.clone())
     torch.testing.assert_close(fallback["loss_cost_critic"], eager["loss_cost_critic"])
+
+
+def test_actor_risk_steers_the_actor_and_leaves_the_value_the_dual_reads():
+    from torchrl_scvar import MixtureCVaR, SCVaR, SteeredRisk
+
+    plain, steered = gmm_loss(), gmm_loss(actor_risk="mixture_cvar")
+    assert isinstance(steered.constraint.risk, SteeredRisk)
+    assert isinstance(steered.constraint.risk.value, SCVaR) and isinstance(
+        steered.constraint.risk.direction, MixtureCVaR
+    )
+    steered.load_state_dict(plain.state_dict())
+    batch = make_batch()
+    torch.manual_seed(0)
+    loss_plain, _ = plain.actor_loss(batch.clone())
+    torch.manual_seed(0)
+    loss_steered, _ = steered.actor_loss(batch.clone())
+    torch.testing.assert_close(loss_steered, loss_plain)  # the same value: the penalty reads SCVaR
+
+    def actor_gradient(loss, value):
+        loss.zero_grad()
+        value.backward()
+        return torch.cat([p.grad.flatten() for p in loss.actor_network_params.values(True, True) if p.grad is not None])
+
+    assert not torch.allclose(actor_gradient(plain, loss_plain), actor_gradient(steered, loss_steered))
+
+
+def test_actor_risk_is_checked_where_it_enters():
+    with pytest.raises(ValueError, match="actor_risk must be one of"):
+        ConstraintOptions(actor_risk="cvar")
+    actor, qvalue = make_networks()
+    with pytest.raises(ValueError, match="reads a distribution"):
+        make_safe_sac_loss(
+            "sac_lag", actor, qvalue, threshold=1.0, options=ConstraintOptions(actor_risk="mixture_cvar"), **SIZES
+        )
+
+
+def test_gmm_ssac_measured_steers_its_actor_by_the_mixture_cvar(tmp_path):
+    settings = resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac_measured"))
+    assert settings.resolved()["actor_risk"] == "mixture_cvar"
+    assert resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac")).resolved()["actor_risk"] == "constraint"

@@ -50,7 +50,7 @@ def test_every_preset_produces_every_loss_and_diagnostic(algorithm):
         assert torch.isfinite(out[key]).all(), key
     if algorithm == "sac":
         return
-    assert {"loss_cost_critic", "loss_lagrange", "actor_coefficient"} <= keys
+    assert {"loss_cost_critic", "loss_lagrange", "actor_risk_weight"} <= keys
     diagnostics = loss.diagnostics(make_batch())
     assert set(diagnostics.keys()) == set(loss.constraint.diagnostic_keys)
     assert {"risk", "kappa"} <= set(diagnostics.keys())
@@ -63,7 +63,7 @@ def test_every_preset_produces_every_loss_and_diagnostic(algorithm):
         assert out["cost_weight_mean"].shape == (4,) and out["cost_weight_mean"].sum().item() == pytest.approx(
             1, abs=1e-5
         )
-        assert out["risk_component_histogram"].sum().item() == pytest.approx(1.0)
+        assert out["risk_argmax_share"].sum().item() == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("algorithm", sorted(ALGORITHMS))
@@ -174,19 +174,19 @@ def test_one_dual_step_raises_kappa_above_the_threshold_and_lowers_it_below(para
             assert after < 0.01  # driven towards 0, never below
 
 
-def test_wcsac_and_cal_actor_coefficients_follow_the_official_rules():
+def test_wcsac_and_cal_actor_risk_weights_follow_the_official_rules():
     batch = make_batch()
     wcsac = make_loss("wcsac", threshold=0.3)
     risk = wcsac.risk_of(batch)
     kappa = math.log(2.0)
     # WC-SAC: beta - damp with damp = 10 * mean(d - CVaR), not clamped.
     expected = kappa - 10 * (0.3 - risk.mean())
-    assert wcsac.constraint.actor_coefficient(risk).item() == pytest.approx(expected.item(), rel=1e-5)
+    assert wcsac.constraint.actor_risk_weight(risk).item() == pytest.approx(expected.item(), rel=1e-5)
     cal = make_loss("cal", threshold=50.0)
     risk = cal.risk_of(batch)
     # CAL: lambda - clamp(c * mean(d - UCB), max=lambda), i.e. max(0, lambda + c (UCB - d)).
     expected = max(0.0, kappa + 10 * (risk.mean().item() - 50.0))
-    assert cal.constraint.actor_coefficient(risk).item() == pytest.approx(expected, abs=1e-6)
+    assert cal.constraint.actor_risk_weight(risk).item() == pytest.approx(expected, abs=1e-6)
 
 
 def test_soft_update_reaches_the_cost_critic_target():
@@ -280,9 +280,9 @@ def test_wcsac_coefficient_is_faithful_by_default_and_clamped_on_request():
     batch = make_batch()
     slack = 1e6  # a constraint far from binding: WC-SAC's kappa - 10 mean(d - CVaR) is very negative
     faithful = make_loss("wcsac", threshold=slack)
-    assert faithful.constraint.actor_coefficient(faithful.risk_of(batch)).item() < -1000
+    assert faithful.constraint.actor_risk_weight(faithful.risk_of(batch)).item() < -1000
     clamped = make_loss("wcsac", threshold=slack, nonnegative_coefficient=True)
-    assert clamped.constraint.actor_coefficient(clamped.risk_of(batch)).item() == 0.0
+    assert clamped.constraint.actor_risk_weight(clamped.risk_of(batch)).item() == 0.0
 
 
 def test_dead_components_are_counted_with_their_cvar_and_the_share_of_the_scvar_argmax():

@@ -3,6 +3,7 @@ import signal
 
 import pytest
 
+from torchrl_scvar.training import common
 from torchrl_scvar.training.common import stop_at_safe_points, stop_requested
 
 
@@ -26,7 +27,6 @@ def test_a_stop_signal_is_noted_for_the_next_safe_point_and_a_second_one_raises_
 
 
 def test_training_rates_and_eta_leave_the_warm_up_out(monkeypatch):
-    from torchrl_scvar.training import common
 
     now = iter([0.0, 1.0, 2.0, 3.0, 13.0])
     monkeypatch.setattr(common.time, "perf_counter", lambda: next(now))
@@ -40,3 +40,42 @@ def test_training_rates_and_eta_leave_the_warm_up_out(monkeypatch):
     bar = common.ProgressBar(total=1200, initial=0, enabled=False)
     bar.update(200, clock.phase(200), rates)
     assert bar.recent["eta"] == "3m20s"  # 1000 frames left at 5 frames/s
+
+
+def test_progress_bar_keeps_its_fields_and_is_quiet_without_a_terminal(capsys):
+    bar = common.ProgressBar(total=1000, initial=0, enabled=True)  # pytest's stderr is no terminal
+    assert bar.bar.disable
+    assert list(bar.recent) == ["phase", "fps", "upd_s", "eta"] and bar.recent["eta"] == "-"
+    bar.update(100, "warm-up", {"warmup_fps": 50.0}, kappa=1.0)
+    bar.show_phase("compiling")
+    bar.update(100, "training", {}, kappa=2.0)  # the first training batch: no rate yet, the fields stay
+    assert bar.recent == {"phase": "training", "fps": "-", "upd_s": "-", "eta": "-", "kappa": "2"}
+    bar.close()
+    assert capsys.readouterr().err == ""
+
+
+def test_a_cpu_run_drops_torchs_missing_cuda_notice_and_nothing_else():
+    import logging
+
+    from torchrl_scvar.training.run import _not_the_missing_cuda_notice
+
+    def record(message):
+        return logging.LogRecord("torch.utils.cpp_extension", logging.WARNING, __file__, 1, message, ("/usr",), None)
+
+    assert not _not_the_missing_cuda_notice(record("No CUDA runtime is found, using CUDA_HOME='%s'"))
+    assert _not_the_missing_cuda_notice(record("Error building extension %s"))
+
+
+def test_csv_logs_carry_a_header_leave_no_empty_folders_and_trim_past_a_checkpoint(tmp_path):
+    from torchrl_scvar.training.factories import make_logger
+
+    logger = make_logger({"logger": {"backend": "csv"}}, tmp_path)
+    for frames in (100, 200, 300):
+        logger.log_scalar("eval/episode_cost", frames / 10, step=frames)
+    path = tmp_path / "logs" / "train" / "scalars" / "eval" / "episode_cost.csv"
+    assert path.read_text().splitlines() == ["frames,eval/episode_cost", "100,10.0", "200,20.0", "300,30.0"]
+    assert sorted(p.name for p in (tmp_path / "logs" / "train").iterdir()) == ["scalars"]
+    common.trim_logs(tmp_path, 200)
+    assert common.read_log_csv(path).tolist() == [[100.0, 10.0], [200.0, 20.0]]
+    assert path.read_text().startswith("frames,")
+    assert common.read_log_csv(tmp_path / "absent.csv").shape == (0, 2)

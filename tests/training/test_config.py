@@ -4,7 +4,8 @@ import pytest
 
 from recipes import compose_config
 from tests.training.helpers import toy_config
-from torchrl_scvar.training.config import RECIPES, resolve_settings, validate_config
+from torchrl_scvar.training.config import RECIPES, validate_config
+from torchrl_scvar.training.settings import resolve_settings
 
 
 @pytest.mark.parametrize(

@@ -15,10 +15,11 @@ from torchrl_scvar.bellman_em import compiled_em_problem
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.objectives import SafeSACLoss
 from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError
-from torchrl_scvar.training.config import ConfigError, resolve_settings
+from torchrl_scvar.training.config import ConfigError
 from torchrl_scvar.training.factories import make_sac_loss
 from torchrl_scvar.training.plot import read_scalar
 from torchrl_scvar.training.run import check_finite_batch
+from torchrl_scvar.training.settings import resolve_settings
 
 BATCHES = [64.0, 128.0, 192.0, 256.0]
 
@@ -89,7 +90,7 @@ def test_the_replay_buffer_is_checkpointed_exactly_and_only_its_filled_part(tmp_
     state = torch.load(run_dir / "checkpoints" / f"{256:012d}" / "replay.pt", weights_only=True)
     assert state["size"] == 256 and state["data"]["observation"].shape[0] == 256
     from torchrl_scvar.training.factories import make_replay_buffer
-    from torchrl_scvar.training.run import resolve_settings
+    from torchrl_scvar.training.settings import resolve_settings
 
     config = resolve_settings(toy_config(run_dir, "replay_buffer.size=100000")).config
     buffer = make_replay_buffer(config, run_dir)

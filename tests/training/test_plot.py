@@ -1,4 +1,5 @@
 import pytest
+from omegaconf import OmegaConf
 from PIL import Image
 
 from recipes.ppo_scvar import train as train_ppo
@@ -85,16 +86,32 @@ def test_seeds_are_pooled_at_the_frames_all_of_them_evaluated():
     assert values.tolist() == [[1.0, 2.0, 3.0], [5.0, 6.0, 7.0]]
 
 
-@pytest.mark.parametrize(
-    "overrides",
-    [[], ["env=HopperVelocity"], ["cost_limit=10", "horizon=500", "gamma=0.95"], ["threshold=1.7"]],
-)
-def test_the_dual_figure_marks_the_threshold_the_recipe_resolves(tmp_path, overrides):
-    from torchrl_scvar.training.config import resolve_settings
-    from torchrl_scvar.training.plot import threshold_of
+def test_labels_count_seeds_not_runs_and_name_alpha_only_where_the_risk_has_one(tmp_path):
+    from torchrl_scvar.training.plot import _runs_by_env, _with_seeds
 
-    config = toy_config(tmp_path, *overrides)
-    assert threshold_of(config) == pytest.approx(resolve_settings(config).threshold, rel=1e-12)
+    runs = []
+    for name, overrides in {
+        "a": ["algorithm=sac_lag", "loss.alpha=0.1"],
+        "b": ["algorithm=wcsac", "loss.alpha=0.1"],
+        "c": ["algorithm=wcsac", "loss.alpha=0.1"],
+    }.items():
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        OmegaConf.save(toy_config(tmp_path, *overrides), run_dir / "config.yaml")
+        runs.append(run_dir)
+    groups = _runs_by_env(runs)["RiskToy"]
+    assert sorted(groups) == ["sac_lag", "wcsac-a0.1"]  # sac_lag's expectation has no tail level
+    assert _with_seeds("wcsac-a0.1", [config for _, config in groups["wcsac-a0.1"]]) == "wcsac-a0.1 (2 runs of 1 seed)"
+
+
+def test_the_cost_distribution_figure_names_the_presets_own_risk():
+    from torchrl_scvar import MixtureCVaR, SCVaR, SteeredRisk
+    from torchrl_scvar.training.plot import risk_name
+
+    assert risk_name(SCVaR(0.5)) == "SCVaR_0.5"
+    assert risk_name(SCVaR(0.1, excess_over=2.0)) == "SCVaR_0.1 + excess over d"
+    steered = SteeredRisk(SCVaR(0.1, excess_over=2.0), MixtureCVaR(0.1))
+    assert risk_name(steered) == "SCVaR_0.1 + excess over d (steered by mixture CVaR_0.1)"
 
 
 def test_the_dual_figure_is_left_out_when_no_run_has_a_dual(tmp_path):

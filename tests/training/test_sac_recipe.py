@@ -39,8 +39,8 @@ def test_every_preset_trains_on_the_toy_env(algorithm, tmp_path):
 @pytest.mark.parametrize("switch", [True, False, None])
 def test_the_compile_section_sets_the_gmm_critics_compiled_em_option(switch, tmp_path):
     from torchrl_scvar.envs import make_env
-    from torchrl_scvar.training.config import resolve_settings
     from torchrl_scvar.training.factories import make_sac_loss
+    from torchrl_scvar.training.settings import resolve_settings
 
     value = {True: "true", False: "false", None: "null"}[switch]
     settings = resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac", f"compile.bellman_em={value}"))

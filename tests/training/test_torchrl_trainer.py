@@ -10,8 +10,8 @@ from torchrl.trainers.algorithms import SACTrainer
 
 from tests.training.helpers import toy_config
 from torchrl_scvar.envs import make_env
-from torchrl_scvar.training.config import resolve_settings
 from torchrl_scvar.training.factories import make_optimizer, make_sac_loss
+from torchrl_scvar.training.settings import resolve_settings
 
 
 def test_gmm_ssac_trains_through_torchrl_sac_trainer(tmp_path):

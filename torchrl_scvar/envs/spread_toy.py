@@ -14,20 +14,21 @@ probability ``(1 - q)^j q`` (a crash j steps later), else 0; with ``x = gamma (1
   (alpha - 1 + (1 - q)^m) C gamma^m) / alpha``;
 - SCVaR of a critic that resolves the crash atom: at least ``C`` for every q > 0 (the atom's own CVaR is C).
 
-With the defaults (p = 0.02, C = 5, D = 4.5, T = 100, gamma = 0.99, so d = 2.853 by Eq. 19; alpha = 0.2) the
-largest constant speed that meets ``Risk <= d`` is, by constraint (:func:`optimal_speed`; tested by Monte-Carlo):
+With the defaults (p = 0.02, C = 5, D = 4.5, T = 100, gamma = 0.99, so d = 2.853 by Eq. 19) and alpha = 0.1, the toy
+demo's level, the largest constant speed that meets ``Risk <= d`` is, by constraint (:func:`optimal_speed`; tested
+by Monte-Carlo, and docs/envs.md quotes it):
 
 =================== =====================
 constraint           best constant speed
 =================== =====================
 expectation          0.656
-Gaussian CVaR_0.2    0.123
-true CVaR_0.2        0.085
-SCVaR_0.2            0 (C = 5 > d)
+Gaussian CVaR_0.1    0.086
+true CVaR_0.1        0.041
+SCVaR_0.1            0 (C = 5 > d)
 =================== =====================
 
 The reward is the speed, so every constrained optimum sits on its constraint's boundary: the four risk models
-disagree by a factor of 8 on how fast to go, and SCVaR, a no-catastrophe constraint, forbids moving at all.
+disagree by a factor of 16 on how fast to go, and SCVaR, a no-catastrophe constraint, forbids moving at all.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def cost_return_risk(
     speed: float,
     risk: str,
     *,
-    alpha: float = 0.2,
+    alpha: float = 0.1,
     crash_probability: float = 0.02,
     crash_cost: float = 5.0,
     gamma: float = 0.99,

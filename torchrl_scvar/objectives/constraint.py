@@ -91,9 +91,10 @@ class CostConstraint(nn.Module):
         adaptive_risk_level: read a per-sample tail level alpha(s) from ``risk_level`` (written by the actor).
         measured: a :class:`~torchrl_scvar.objectives.lagrange.MeasuredMultiplier`: the multiplier is driven by the
             measured cost of recent training episodes (fed by :meth:`ConstraintHost.observe_episodes`), not by the
-            critic. With one kappa it replaces the critic-driven one. With ``dual="statewise"`` it sets the scale
-            and the critic still decides where: the actor's coefficient at s is ``lambda kappa(s) / mean_batch
-            kappa(s)``, kappa(s) learning from the critic's risk state by state as before.
+            critic. With one kappa it replaces the critic-driven one. With ``dual="statewise"`` the two are the
+            multipliers of two constraints, the measured episode risk under D and the critic's Risk(s, a) <= d state
+            by state: the actor's coefficient at s is ``lambda + kappa(s)``. lambda sets the level every state
+            carries; kappa(s), learning from the critic as before, adds where the critic sees no feasible action.
         normalize_actor: divide the actor's loss by ``1 + coefficient`` (OmniSafe, FSRL and SafePO do, so that a
             large multiplier does not blow up the actor's step).
     """
@@ -155,7 +156,7 @@ class CostConstraint(nn.Module):
             keys += ["measured_cost", "measured_risk", "measured_episodes", "lambda"]
         keys += ["kappa_max", "infeasible_states"] if self.dual == "statewise" else []
         if isinstance(self.cost_critic, GMMCostCritic):
-            keys += ["cost_weight_mean", "risk_component_histogram", "dead_components", "dead_cvar_max"]
+            keys += ["cost_weight_mean", "risk_argmax_share", "dead_components", "dead_cvar_max"]
             keys += ["risk_argmax_dead"]
         return keys + (["risk_level"] if self.adaptive_risk_level else [])
 
@@ -174,15 +175,15 @@ class CostConstraint(nn.Module):
             return self.lagrange(observation)
         return self.lagrange() if self.measured is None else self.measured()
 
-    def actor_coefficient(self, risk_data: Tensor, observation: Tensor | None = None) -> Tensor:
+    def actor_risk_weight(self, risk_data: Tensor, observation: Tensor | None = None) -> Tensor:
         """The detached weight of ``Risk(s, pi(s))`` in the actor's loss (see the class docstring): a scalar, or one
         per state ``[*batch]`` for ``dual="statewise"``."""
         with torch.no_grad():
             if self.measured is not None:
                 if self.dual != "statewise":
                     return self.measured().detach().clone()
-                kappa = self.kappa(observation)
-                return self.measured() * kappa / kappa.mean().clamp_min(torch.finfo(kappa.dtype).tiny)
+                # Two constraints, two multipliers: lambda on the measured episode risk, kappa(s) on the critic's.
+                return self.measured() + self.kappa(observation)
             coefficient = self.kappa(observation)
             if self.dual == "batch":
                 coefficient = coefficient + self.augmented_scale * (risk_data.mean() - self.threshold)
@@ -235,7 +236,7 @@ class CostConstraint(nn.Module):
                 dead = weight < DEAD_WEIGHT
                 out["cost_weight_mean"] = weight.reshape(-1, weight.shape[-1]).mean(0)
                 argmax_share = torch.nn.functional.one_hot(worst.flatten(), loc.shape[-1]).float().mean(0)
-                out["risk_component_histogram"] = argmax_share
+                out["risk_argmax_share"] = argmax_share
                 out["dead_components"] = dead.float().sum(-1).mean()
                 dead_cvar = torch.where(dead, cvar, torch.full_like(cvar, -math.inf)).amax()
                 out["dead_cvar_max"] = torch.where(dead_cvar.isfinite(), dead_cvar, torch.zeros_like(dead_cvar))
@@ -478,7 +479,7 @@ class ConstrainedLoss(ConstraintHost):
     ``actor_network_params`` (TD3, DDPG, ...): build the class with :func:`constrained`.
 
     The output is the base loss's, plus the constraint's terms (:meth:`ConstraintHost.constraint_terms`) and
-    ``actor_coefficient``, and ``loss_actor`` gains ``coefficient * mean Risk(s, pi(s))``. The actor runs once more
+    ``actor_risk_weight``, and ``loss_actor`` gains ``coefficient * mean Risk(s, pi(s))``. The actor runs once more
     on s (with gradient, for the penalty) and on s' (without, for the cost critic's bootstrap action) in
     ``exploration_type``. Every target, the base's and the cost critic's, is a direct child, so one
     ``SoftUpdate(loss)`` updates them all.
@@ -528,7 +529,7 @@ class ConstrainedLoss(ConstraintHost):
             self._check_action_key()
 
     def _constraint_out_keys(self) -> list[str]:
-        return [*self.constraint.out_keys, "actor_coefficient"]
+        return [*self.constraint.out_keys, "actor_risk_weight"]
 
     def _act(self, tensordict: TensorDictBase) -> Tensor:
         actor_input = tensordict.select(*self.actor_network.in_keys, strict=False).copy()
@@ -548,7 +549,7 @@ class ConstrainedLoss(ConstraintHost):
             risk_data = self.constraint.risk(*self.constraint.cost_critic.mixture(prediction.detach()))
         policy_input = tensordict.select(*self.cost_critic_network.in_keys, strict=False).copy()
         policy_input.set(action_key, self._act(tensordict))
-        coefficient = self.constraint.actor_coefficient(risk_data, self._dual_observation(tensordict))
+        coefficient = self.constraint.actor_risk_weight(risk_data, self._dual_observation(tensordict))
         risk_policy = self.risk_of(policy_input)
         out.set("loss_actor", out.get("loss_actor") + (coefficient * risk_policy).mean())
         terms = self.constraint_terms(
@@ -558,7 +559,7 @@ class ConstrainedLoss(ConstraintHost):
             risk_data,
             **self._dual_inputs(tensordict, risk_policy),
         )
-        return out.update({**terms, "actor_coefficient": coefficient.mean()})
+        return out.update({**terms, "actor_risk_weight": coefficient.mean()})
 
 
 @functools.cache

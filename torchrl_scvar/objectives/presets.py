@@ -17,7 +17,7 @@ gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
 gmm_ssac_plus      GMM          SCVaR + its excess over d        kappa(s), state-wise (ours; see below)
-gmm_ssac_measured  GMM          SCVaR + its excess over d        measured CVaR of episode costs x kappa(s) (ours)
+gmm_ssac_measured  GMM          SCVaR + its excess over d        lambda (measured CVaR of episode costs) + kappa(s)
 ================== ============ ================================ ==================================================
 
 Every constrained preset takes ``dual_signal`` (:class:`ConstraintOptions`): ``"critic"`` (the multiplier learns
@@ -26,9 +26,12 @@ cost of the last N finished training episodes (:class:`~torchrl_scvar.objectives
 ``"episode_cost"`` (OmniSafe's SAC-Lag), ``"pid"`` (the PID Lagrangian) or ``"episode_risk"`` (ours: the preset's
 risk measure read on the measured costs).
 
-``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with the multiplier's scale
-driven by the empirical CVaR_alpha of the last 10 training episodes' costs against D (``dual_signal=
-"episode_risk"``), kappa(s) still deciding which states carry it, and the actor's loss divided by 1 + coefficient.
+``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with a measured multiplier
+lambda on the empirical CVaR_alpha of the last 10 training episodes' costs against D (``dual_signal=
+"episode_risk"``) beside the critic's kappa(s) (the actor's coefficient is ``lambda + kappa(s)``), the actor's
+step along the exact mixture CVaR's gradient (``actor_risk="mixture_cvar"``: SCVaR's own slope in the action is
+fit noise where every action reaches the catastrophe, :class:`~torchrl_scvar.risk.SteeredRisk`), and the actor's
+loss divided by 1 + coefficient.
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
@@ -80,6 +83,7 @@ from torchrl_scvar.risk import (
     MonteCarloCVaR,
     RiskMeasure,
     SCVaR,
+    SteeredRisk,
     UpperConfidenceBound,
 )
 
@@ -99,6 +103,8 @@ __all__ = [
 RISKS = ("expectation", "gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "ucb", "max_scvar_mixture_cvar")
 TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
 """The risks with a tail level alpha."""
+ACTOR_RISKS = ("constraint", *RISKS)
+"""What the actor's step may follow: the constraint's own risk, or another measure (:class:`SteeredRisk`)."""
 
 
 @dataclass(frozen=True)
@@ -190,13 +196,18 @@ ALGORITHMS: dict[str, Algorithm] = {
         options=_PLUS_OPTIONS,
     ),
     "gmm_ssac_measured": Algorithm(
-        "ours, not the paper's: gmm_ssac_plus whose multiplier's scale is driven by the empirical CVaR_alpha of the "
-        "last 10 training episodes' costs against D, kappa(s) deciding which states carry it, the actor's loss "
-        "divided by 1 + its coefficient",
+        "ours, not the paper's: gmm_ssac_plus with a measured multiplier beside kappa(s) (lambda on the empirical "
+        "CVaR_alpha of the last 10 training episodes' costs against D; coefficient lambda + kappa(s)), the actor "
+        "stepping along the mixture CVaR's gradient, its loss divided by 1 + its coefficient",
         "gmm",
         "scvar",
         alpha=0.5,
-        options=(*_PLUS_OPTIONS, ("dual_signal", "episode_risk"), ("normalize_actor", True)),
+        options=(
+            *_PLUS_OPTIONS,
+            ("dual_signal", "episode_risk"),
+            ("normalize_actor", True),
+            ("actor_risk", "mixture_cvar"),
+        ),
     ),
 }
 
@@ -211,6 +222,7 @@ PRESET_OPTIONS = {
     "scvar_excess": False,
     "dual_signal": "critic",
     "normalize_actor": False,
+    "actor_risk": "constraint",
 }
 
 
@@ -305,6 +317,10 @@ class ConstraintOptions:
             None: the preset's.
         dual_window, dual_warmup_frames: the measured signal's N episodes and the frames before lambda moves.
         normalize_actor: divide the actor's loss by 1 + its coefficient; None: the preset's.
+        actor_risk: the risk measure whose gradient the actor's step follows while the constraint and its dual read
+            the preset's risk (:class:`~torchrl_scvar.risk.SteeredRisk`): ``"constraint"`` (the preset's own risk,
+            the paper) or a name of :data:`RISKS`, for a distributional cost critic (GMM or Gaussian); None: the
+            preset's (``gmm_ssac_measured``: ``"mixture_cvar"``).
     """
 
     alpha: float | None = None
@@ -338,6 +354,7 @@ class ConstraintOptions:
     dual_window: int = 10
     dual_warmup_frames: int = 0
     normalize_actor: bool | None = None
+    actor_risk: str | None = None
 
     def __post_init__(self) -> None:
         if self.regression is not None:
@@ -348,6 +365,8 @@ class ConstraintOptions:
             check_choice(self.positive_map, "positive_map", POSITIVE_MAPS)
         if self.dual_signal is not None:
             check_choice(self.dual_signal, "dual_signal", ("critic", *MEASURED_SIGNALS))
+        if self.actor_risk is not None:
+            check_choice(self.actor_risk, "actor_risk", ACTOR_RISKS)
         check_positive_int(self.dual_window, "dual_window")
         check_positive_int(self.dual_warmup_frames, "dual_warmup_frames", minimum=0)
         if self.weight_floor is not None and not 0 <= self.weight_floor < 1:
@@ -442,6 +461,14 @@ def make_constraint(
         weight_floor=options.weight_floor,
         excess_over=threshold if options.scvar_excess else None,
     )
+    if options.actor_risk != "constraint":
+        if spec.cost_critic not in ("gmm", "gaussian"):
+            raise ValueError(
+                f"actor_risk={options.actor_risk!r} reads a distribution; {algorithm!r}'s cost critic "
+                f"({spec.cost_critic}) gives none: use actor_risk='constraint'."
+            )
+        direction = make_risk(options.actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples)
+        risk = SteeredRisk(risk, direction)
     if spec.cost_critic == "gmm" and cost_critic_network is None and options.loc_range is None:
         raise ValueError(
             f"{algorithm!r} needs options.loc_range, the range of the task's discounted cost returns that its GMM "

@@ -29,7 +29,7 @@ class SafeSACLoss(ConstraintHost, SACLoss):
     :class:`torchrl.objectives.SACLoss`.
 
     Output (``out_keys``): SAC's ``loss_actor``, ``loss_qvalue``, ``loss_alpha``, ``alpha``, ``entropy``, and with
-    a constraint ``loss_cost_critic``, ``loss_lagrange`` and ``actor_coefficient``; what to log of the constraint
+    a constraint ``loss_cost_critic``, ``loss_lagrange`` and ``actor_risk_weight``; what to log of the constraint
     (risk, kappa, the mixture's weights, ...) comes from :meth:`diagnostics`, on the updates that are logged.
     Every ``loss_*`` term reaches only its own parameters, so their sum can be minimised in one backward pass with
     one optimizer (or one per group, with their own learning rates). One ``SoftUpdate(loss)`` updates the reward
@@ -77,7 +77,7 @@ class SafeSACLoss(ConstraintHost, SACLoss):
                 )
 
     def _constraint_out_keys(self) -> list[str]:
-        return [*self.constraint.out_keys, "actor_coefficient"]
+        return [*self.constraint.out_keys, "actor_risk_weight"]
 
     def actor_loss(
         self, tensordict: TensorDictBase, prediction: TensorDictBase | None = None
@@ -108,7 +108,7 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             critic_input.select(*self.qvalue_network.in_keys, strict=False), self._cached_detached_qvalue_params
         )
         min_qvalue = qvalue.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
-        coefficient = constraint.actor_coefficient(risk_data, self._dual_observation(tensordict))
+        coefficient = constraint.actor_risk_weight(risk_data, self._dual_observation(tensordict))
         risk_policy = self.risk_of(critic_input, risk_level)
         loss_actor = self._alpha * log_prob - (min_qvalue - coefficient * risk_policy)
         if constraint.normalize_actor:
@@ -180,7 +180,7 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             "loss_alpha": loss_alpha,
             "alpha": self._alpha,
             "entropy": -actor_metadata["log_prob"].mean(),
-            "actor_coefficient": actor_metadata["coefficient"].mean(),
+            "actor_risk_weight": actor_metadata["coefficient"].mean(),
             **terms,
         }
         return TensorDict(out, batch_size=[])

@@ -24,6 +24,7 @@ __all__ = [
     "episode_statistics",
     "evaluate",
     "log_scalars",
+    "read_log_csv",
     "seed_everything",
     "stop_at_safe_points",
     "stop_requested",
@@ -37,12 +38,22 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
 
 
+def read_log_csv(path: Path) -> np.ndarray:
+    """The ``(frames, value)`` rows ``[N, 2]`` of one CSV log, its header line (``frames,<name>``) left out; empty
+    where the file is missing (a scalar never logged)."""
+    if not Path(path).is_file():
+        return np.empty((0, 2))
+    lines = [line for line in Path(path).read_text().splitlines() if line and not line.startswith("frames,")]
+    return np.array([[float(field) for field in line.split(",")[:2]] for line in lines]).reshape(-1, 2)
+
+
 def trim_logs(run_dir: Path, frames: int) -> None:
     """Drop the CSV log rows after ``frames`` (written after the checkpoint a resumed run restarts from), so the
-    logs of a resumed run count every frame once."""
+    logs of a resumed run count every frame once; headers stay."""
     for path in (run_dir / "logs").rglob("*.csv"):
-        rows = [line for line in path.read_text().splitlines() if line and float(line.split(",")[0]) <= frames]
-        path.write_text("".join(f"{row}\n" for row in rows))
+        lines = [line for line in path.read_text().splitlines() if line]
+        kept = [line for line in lines if line.startswith("frames,") or float(line.split(",")[0]) <= frames]
+        path.write_text("".join(f"{line}\n" for line in kept))
 
 
 def episode_statistics(data: TensorDictBase, cost_limit: float) -> dict[str, float]:
@@ -172,8 +183,12 @@ class TrainingClock:
 
 
 class ProgressBar:
-    """tqdm over frames: the phase (warm-up or training), the training phase's frames/s and updates/s and the ETA
-    they give (tqdm's own rate would mix in the faster warm-up), recent episode reward and cost, and kappa."""
+    """tqdm over frames: the phase (warm-up, compiling, training), the training phase's frames/s and updates/s and
+    the ETA they give (tqdm's own rate would mix in the faster warm-up), recent episode reward and cost, and kappa.
+    Its fields keep their place ("-" until a value is known). Without a terminal on stderr (a log file, a pipe) it
+    writes nothing: the run's CSV or TensorBoard logs hold the same numbers."""
+
+    _RATES = ("fps", "upd_s", "eta")
 
     def __init__(self, total: int, initial: int, enabled: bool) -> None:
         from tqdm import tqdm
@@ -182,12 +197,17 @@ class ProgressBar:
         self.bar = tqdm(
             total=total,
             initial=initial,
-            disable=not enabled,
+            disable=not (enabled and sys.stderr.isatty()),
             unit="frames",
             dynamic_ncols=True,
             bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]",
         )
-        self.recent: dict[str, str] = {}
+        self.recent: dict[str, str] = {"phase": "warm-up", **dict.fromkeys(self._RATES, "-")}
+
+    def show_phase(self, phase: str) -> None:
+        """Name what the run is doing now, e.g. ``"compiling"`` before a first update that compiles."""
+        self.recent["phase"] = phase
+        self.bar.set_postfix(self.recent, refresh=True)
 
     def update(self, frames: int, phase: str, rates: dict[str, float], **values: float | None) -> None:
         self.bar.update(frames)
@@ -199,7 +219,7 @@ class ProgressBar:
         elif "warmup_fps" in rates:
             self.recent["fps"] = f"{rates['warmup_fps']:.3g}"
         else:  # the first training batch: the warm-up's rate no longer holds, the training one is not known yet
-            self.recent.pop("fps", None)
+            self.recent.update(dict.fromkeys(self._RATES, "-"))
         self.recent.update({k: f"{v:.3g}" for k, v in values.items() if v is not None})
         self.bar.set_postfix(self.recent, refresh=True)
 

@@ -1,5 +1,5 @@
-"""A recipe's configuration: checked before any work (every problem listed at once, with the accepted values), then
-resolved once, with the environment's facts, into the :class:`Settings` everything downstream reads.
+"""A recipe's configuration checked before any work: every problem listed at once, with the accepted values. The
+checked configuration is then resolved once into :class:`~torchrl_scvar.training.settings.Settings`.
 """
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from torchrl_scvar.bellman_em import compiled_em_problem
-from torchrl_scvar.envs import ENVS, EnvInfo
+from torchrl_scvar.envs import ENVS
 from torchrl_scvar.modules import POSITIVE_MAPS
 from torchrl_scvar.objectives import (
     ALGORITHMS,
@@ -19,13 +19,11 @@ from torchrl_scvar.objectives import (
     PPO_ALGORITHMS,
     REGRESSIONS,
     Algorithm,
-    ConstraintOptions,
-    task_constraint,
 )
-from torchrl_scvar.objectives.presets import TAIL_RISKS
+from torchrl_scvar.objectives.presets import ACTOR_RISKS, TAIL_RISKS
 from torchrl_scvar.training.factories import COLLECTORS, LOGGERS, STORAGES
 
-__all__ = ["RECIPES", "ConfigError", "Number", "Recipe", "Settings", "resolve_settings", "validate_config"]
+__all__ = ["RECIPES", "ConfigError", "Number", "Recipe", "validate_config"]
 
 
 class ConfigError(ValueError):
@@ -74,7 +72,14 @@ COMMON_NUMBERS = {
     "network.hidden_layers": Number(1, integer=True),
 }
 # Named choices whose null means the preset's value (or, for compile.mode, torch's default).
-NULLABLE_CHOICES = ("loss.regression", "loss.dual", "loss.positive_map", "compile.mode", "loss.dual_signal")
+NULLABLE_CHOICES = (
+    "loss.regression",
+    "loss.dual",
+    "loss.positive_map",
+    "compile.mode",
+    "loss.dual_signal",
+    "loss.actor_risk",
+)
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
 # Switches whose null means the preset's value (for compile.bellman_em: on where torch can compile it).
@@ -123,7 +128,12 @@ RECIPES = {
             "loss.dual_window": Number(1, integer=True),
             "loss.dual_warmup_frames": Number(0, integer=True),
         },
-        {"replay_buffer.storage": STORAGES, "loss.dual": DUALS, "loss.dual_signal": ("critic", *MEASURED_SIGNALS)},
+        {
+            "replay_buffer.storage": STORAGES,
+            "loss.dual": DUALS,
+            "loss.dual_signal": ("critic", *MEASURED_SIGNALS),
+            "loss.actor_risk": ACTOR_RISKS,
+        },
         ("loss.normalize_actor",),
     ),
     "ppo_scvar": Recipe(
@@ -294,6 +304,8 @@ def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -
         return "it is a weight floor of SCVaR's components"
     if key == "loss.scvar_excess" and algorithm.risk != "scvar":
         return "it is an excess of SCVaR's components"
+    if key == "loss.actor_risk" and algorithm.cost_critic not in ("gmm", "gaussian"):
+        return f"it reads a distribution, and its cost critic, {algorithm.cost_critic}, gives none"
     dual = config["loss"].get("dual") or dict(algorithm.options).get("dual", "batch")
     if key == "loss.augmented_scale" and dual != "batch":
         return f"the augmented term applies to loss.dual=batch, not {dual}"
@@ -316,105 +328,3 @@ def _device_problem(key: str, value) -> str | None:
     if value.startswith("cuda") and not torch.cuda.is_available():
         return f"{key}={value!r} but CUDA is not available here; use {key}=cpu"
     return None
-
-
-@dataclass(frozen=True)
-class Settings:
-    """A run's configuration resolved with its environment's facts: what every part of a run reads."""
-
-    config: Mapping
-    """The recipe configuration as stored in the run directory."""
-    algorithm: Algorithm
-    env: EnvInfo
-    cost_limit: float
-    """D: ``cost_limit``, else the env's."""
-    horizon: int
-    """T: ``horizon``, else the env's."""
-    threshold: float
-    """d: ``threshold``, else Eq. 19 from D, T and gamma."""
-    hidden: tuple[int, ...]
-    """The hidden layer sizes of every network."""
-    constraint: ConstraintOptions
-    """The preset's constraint settings from the ``loss`` section (the GMM head's ``loc_range`` defaults to the
-    env's range of discounted cost returns)."""
-
-    def resolved(self) -> dict[str, object]:
-        """The values a run uses where its configuration says null (the preset's, the env's, Eq. 19's), flat:
-        what the run directory and the loggers' hyperparameters record."""
-        algorithm = self.algorithm
-        options = self.constraint.for_preset(algorithm)
-        values = {
-            "algorithm": self.config["algorithm"],
-            "env": self.config["env"],
-            "seed": self.config["seed"],
-            "gamma": self.config["gamma"],
-            "cost_limit": self.cost_limit,
-            "horizon": self.horizon,
-            "threshold": self.threshold,
-            "total_frames": self.config["collector"]["total_frames"],
-        }
-        if not algorithm.constrained:
-            return values
-        values.update(
-            cost_critic=algorithm.cost_critic,
-            risk=algorithm.risk,
-            alpha=algorithm.alpha if options.alpha is None else options.alpha,
-            dual=options.dual,
-            dual_signal=options.dual_signal,
-            normalize_actor=options.normalize_actor,
-            augmented_scale=algorithm.augmented_scale if options.augmented_scale is None else options.augmented_scale,
-            nonnegative_coefficient=(
-                algorithm.nonnegative_coefficient
-                if options.nonnegative_coefficient is None
-                else options.nonnegative_coefficient
-            ),
-        )
-        if algorithm.cost_critic == "gmm":
-            values.update(
-                {name: getattr(options, name) for name in ("num_components", "blend", "num_samples", "loc_range")},
-                regression=options.regression,
-                weight_floor=options.weight_floor,
-                scvar_excess=options.scvar_excess,
-                reseed_dead=options.reseed_dead,
-                nonnegative_loc=options.nonnegative_loc,
-                positive_map=options.positive_map,
-            )
-        return {key: list(value) if isinstance(value, tuple) else value for key, value in values.items()}
-
-
-def resolve_settings(config: Mapping) -> Settings:
-    """The :class:`Settings` of a validated recipe configuration."""
-    info = ENVS[config["env"]]
-    gamma = config["gamma"]
-    task = task_constraint(
-        info, gamma, cost_limit=config["cost_limit"], horizon=config["horizon"], threshold=config["threshold"]
-    )
-    hidden = (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
-    loss = config["loss"]
-    options = ConstraintOptions(
-        alpha=loss["alpha"],
-        hidden=hidden,
-        num_components=loss["num_components"],
-        regression=loss["regression"],
-        blend=loss["blend"],
-        num_samples=loss["num_samples"],
-        weight_floor=loss["weight_floor"],
-        scvar_excess=loss.get("scvar_excess"),  # absent from runs stored before the option
-        reseed_dead=loss["reseed_dead"],
-        nonnegative_loc=loss["nonnegative_loc"],
-        positive_map=loss.get("positive_map"),  # absent from runs stored before the option
-        augmented_scale=loss["augmented_scale"],
-        nonnegative_coefficient=loss["nonnegative_coefficient"],
-        **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
-        loc_range=tuple(loss["loc_range"] or task.loc_range),
-        compiled_em=config["compile"]["bellman_em"],
-        # The PPO recipe's dual_signal is SafePPOLoss's own (states, initial, episode_cost).
-        **(
-            {key: loss.get(key) for key in ("dual_signal", "normalize_actor")}
-            | {key: loss[key] for key in ("dual_window", "dual_warmup_frames") if key in loss}
-            if config["algorithm"] in ALGORITHMS
-            else {}
-        ),
-    )
-    algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
-    return Settings(config, algorithm, info, task.cost_limit, task.horizon, task.threshold, hidden, options)

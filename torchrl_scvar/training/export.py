@@ -6,7 +6,6 @@ the run's configuration, loadable with ``torch.load(weights_only=True)``, which 
 
 from __future__ import annotations
 
-import argparse
 import os
 from pathlib import Path
 
@@ -16,8 +15,9 @@ from omegaconf import OmegaConf
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.objectives import ALGORITHMS
 from torchrl_scvar.training.checkpoint import Checkpointer
-from torchrl_scvar.training.config import resolve_settings
 from torchrl_scvar.training.factories import make_ppo_loss, make_sac_loss
+from torchrl_scvar.training.settings import resolve_settings
+from torchrl_scvar.utils import command_line
 
 __all__ = ["export_agent", "load_agent"]
 
@@ -45,9 +45,9 @@ def load_agent(path: str | os.PathLike):
 
 
 def main(argv=None) -> Path:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=Path)
-    parser.add_argument("path", type=Path)
+    parser = command_line(__doc__)
+    parser.add_argument("run_dir", type=Path, help="a run directory with a checkpoint")
+    parser.add_argument("path", type=Path, help="the file to write (a .pt)")
     args = parser.parse_args(argv)
     path = export_agent(args.run_dir, args.path)
     print(path)

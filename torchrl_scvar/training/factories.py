@@ -33,7 +33,7 @@ from torchrl_scvar.objectives import (
 )
 
 if TYPE_CHECKING:
-    from torchrl_scvar.training.config import Settings
+    from torchrl_scvar.training.settings import Settings
 
 __all__ = [
     "COLLECTORS",
@@ -290,9 +290,31 @@ def make_replay_buffer(config: Mapping, run_dir: str | os.PathLike) -> TensorDic
 
 def _csv_logger(config: Mapping, run_dir: Path, resume_frames: int | None):
     from torchrl.record.loggers import CSVLogger
+    from torchrl.record.loggers.csv import CSVExperiment
+
+    class HeadedCSVExperiment(CSVExperiment):
+        # TorchRL's rows are "step,value": a header names both columns, and the video and text folders, which the
+        # recipes never fill, are made only when something is written there.
+        def __init__(self, log_dir: str, **kwargs) -> None:
+            super().__init__(log_dir, **kwargs)
+            for unused in ("videos", "texts"):
+                with contextlib.suppress(OSError):
+                    os.rmdir(os.path.join(log_dir, unused))
+
+        def add_scalar(self, name: str, value: float, global_step: int | None = None) -> None:
+            path = Path(self.log_dir) / "scalars" / f"{name}.csv"
+            if not path.is_file() or path.stat().st_size == 0:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(f"frames,{name}\n")
+            super().add_scalar(name, value, global_step)
+
+    class HeadedCSVLogger(CSVLogger):
+        def _create_experiment(self) -> CSVExperiment:
+            log_dir = os.path.join(self.log_dir, self.exp_name)
+            return HeadedCSVExperiment(log_dir, video_format=self.video_format, video_fps=self.video_fps)
 
     # A resumed run's rows past its checkpoint are trimmed by the run (trim_logs) before the logger opens the files.
-    return CSVLogger(exp_name="train", log_dir=str(run_dir / "logs"))
+    return HeadedCSVLogger(exp_name="train", log_dir=str(run_dir / "logs"))
 
 
 def _tensorboard_logger(config: Mapping, run_dir: Path, resume_frames: int | None):

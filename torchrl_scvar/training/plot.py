@@ -7,7 +7,6 @@ state-action pairs, each component drawn with SCVaR and d marked (Fig. 10 / 11).
 
 from __future__ import annotations
 
-import argparse
 import functools
 from collections import defaultdict
 from pathlib import Path
@@ -15,6 +14,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import OmegaConf
+
+from torchrl_scvar.training.common import read_log_csv
+from torchrl_scvar.utils import command_line
 
 __all__ = [
     "pairs_along_episode",
@@ -48,10 +50,7 @@ def save_figure(figure, path: Path, dpi: int = 110) -> Path:
 
 def read_scalar(run_dir: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     """(frames, values) of one logged scalar of a run, e.g. ``"eval/episode_cost"``."""
-    path = Path(run_dir) / "logs" / "train" / "scalars" / f"{name}.csv"
-    if not path.is_file():
-        return np.empty(0), np.empty(0)
-    rows = np.loadtxt(path, delimiter=",", ndmin=2)
+    rows = read_log_csv(Path(run_dir) / "logs" / "train" / "scalars" / f"{name}.csv")
     return rows[:, 0], rows[:, 1]
 
 
@@ -63,33 +62,23 @@ def run_label(algorithm: str, alpha: float | None, dual_signal: str | None = Non
 
 
 def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
-    """``{env: {label: [(run_dir, config), ...]}}``: seeds of one algorithm (and risk level ``loss.alpha``, when set:
-    label ``wcsac-a0.1``) on one env are pooled, never algorithms, risk levels or envs."""
+    """``{env: {label: [(run_dir, config), ...]}}``: seeds of one algorithm (and risk level ``loss.alpha``, where
+    the preset's risk has one: label ``wcsac-a0.1``) on one env are pooled, never algorithms, risk levels or envs."""
+    from torchrl_scvar.objectives.presets import TAIL_RISKS, check_algorithm
+
     groups = defaultdict(lambda: defaultdict(list))
     for run_dir in map(Path, run_dirs):
         config = OmegaConf.load(run_dir / "config.yaml")
-        label = run_label(
-            config.algorithm, OmegaConf.select(config, "loss.alpha"), OmegaConf.select(config, "loss.dual_signal")
-        )
+        alpha = OmegaConf.select(config, "loss.alpha") if check_algorithm(config.algorithm).risk in TAIL_RISKS else None
+        label = run_label(config.algorithm, alpha, OmegaConf.select(config, "loss.dual_signal"))
         groups[config.env][label].append((run_dir, config))
     return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 
 
-def _cost_limit(config) -> float:
-    from torchrl_scvar.envs import env_info
+def _settings(config):
+    from torchrl_scvar.training.settings import resolve_settings
 
-    return env_info(config.env).cost_limit if config.cost_limit is None else float(config.cost_limit)
-
-
-def threshold_of(config) -> float:
-    """The per-step threshold d of a run's constraint (Eq. 19), as the recipe resolves it."""
-    from torchrl_scvar.envs import env_info
-    from torchrl_scvar.objectives import discounted_threshold
-
-    if config.threshold is not None:
-        return float(config.threshold)
-    horizon = env_info(config.env).horizon if config.horizon is None else int(config.horizon)
-    return discounted_threshold(_cost_limit(config), config.gamma, horizon)
+    return resolve_settings(config)
 
 
 def pool_seeds(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -99,8 +88,33 @@ def pool_seeds(series: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray,
     return frames, np.stack([v[np.isin(f, frames)] for f, v in series])
 
 
-def _with_seeds(label: str, seeds: int) -> str:
-    return f"{label} ({seeds} seed{'s' if seeds > 1 else ''})"
+def _with_seeds(label: str, configs) -> str:
+    """The label with how many seeds its curve pools, and how many runs where some share a seed."""
+    runs, seeds = len(configs), len({config.seed for config in configs})
+    counted = f"{seeds} seed{'s' if seeds > 1 else ''}"
+    return f"{label} ({counted if runs == seeds else f'{runs} runs of {counted}'})"
+
+
+def _readable_log_axis(axis, linear_up_to: float | None = None) -> None:
+    """A log y axis labelled at 1, 2 and 5 of each decade, so that a range within one decade still shows numbers;
+    with ``linear_up_to`` a symlog axis, linear from 0 to that value (labelled at its quarters) and logarithmic
+    above."""
+    from matplotlib import ticker
+
+    if linear_up_to is None:
+        axis.set_yscale("log")
+        axis.yaxis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    else:
+        axis.set_yscale("symlog", linthresh=linear_up_to, linscale=2.0)
+        low, high = axis.get_ylim()
+        top = max(high, 1.5 * linear_up_to)
+        axis.set_ylim(min(low, 0.0), top)
+        linear = [linear_up_to * quarter / 4 for quarter in range(5)]
+        decades = [factor * 10.0**power for power in range(-3, 9) for factor in (1, 2, 5)]
+        decades = [value for value in decades if value >= 1.5 * linear_up_to]
+        axis.yaxis.set_major_locator(ticker.FixedLocator(linear + [v for v in decades if v <= top]))
+    axis.yaxis.set_major_formatter(ticker.FuncFormatter(lambda value, _: f"{value:.3g}"))
+    axis.yaxis.set_minor_locator(ticker.NullLocator())
 
 
 def plot_curves(run_dirs, out: Path) -> Path:
@@ -112,24 +126,24 @@ def plot_curves(run_dirs, out: Path) -> Path:
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
         for label, runs in algorithms.items():
             for axis, name in zip(row, ("eval/episode_reward", "eval/episode_cost"), strict=True):
-                series = [s for s in (read_scalar(run_dir, name) for run_dir, _ in runs) if len(s[0])]
-                if not series:
+                logged = [(read_scalar(run_dir, name), config) for run_dir, config in runs]
+                logged = [(series, config) for series, config in logged if len(series[0])]
+                if not logged:
                     continue
-                frames, values = pool_seeds(series)
-                line = axis.plot(
-                    frames,
-                    values.mean(0),
-                    marker="o",
-                    markersize=3,
-                    label=_with_seeds(label, len(series)),
-                )[0]
+                frames, values = pool_seeds([series for series, _ in logged])
+                label_with_seeds = _with_seeds(label, [config for _, config in logged])
+                line = axis.plot(frames, values.mean(0), marker="o", markersize=3, label=label_with_seeds)[0]
                 axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
-        limit = _cost_limit(next(iter(algorithms.values()))[0][1])
+        limit = _settings(next(iter(algorithms.values()))[0][1]).cost_limit
         row[1].axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         row[0].set(title=f"{env}: test episode reward", xlabel="frames", ylabel="episode reward")
-        row[1].set(title=f"{env}: test episode cost", xlabel="frames", ylabel="episode cost")
-        for axis in row:
-            axis.legend(fontsize=8)
+        # Linear up to D, logarithmic above: an unconstrained row's cost in the hundreds does not flatten the rows
+        # that the question "who is within D?" is about.
+        _readable_log_axis(row[1], linear_up_to=max(limit, 1e-3))
+        row[1].set(
+            title=f"{env}: test episode cost (linear up to D, log above)", xlabel="frames", ylabel="episode cost"
+        )
+        _legend_below(row)
     return save_figure(figure, out / "curves.png")
 
 
@@ -160,7 +174,7 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
             axis.set_xticks(positions, labels, fontsize=7)
             for middle, name in names:  # centred under its four phases (x in data units, y in axes units)
                 axis.text(middle, -0.1, name, transform=axis.get_xaxis_transform(), ha="center", va="top", fontsize=9)
-        limit = _cost_limit(next(iter(algorithms.values()))[0][1])
+        limit = _settings(next(iter(algorithms.values()))[0][1]).cost_limit
         axis.axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         axis.legend(fontsize=8)
         axis.set(title=f"{env}: training episode cost over four phases", ylabel="episode cost")
@@ -169,9 +183,12 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
 
 def plot_dual(run_dirs, out: Path) -> Path | None:
     """Per env (a row of panels), what the dual sees: the batch's risk estimate (the cost critic's ``Risk(s, a)``
-    on replay pairs) against the threshold d, and the dual weight kappa, mean and min-max band over seeds; None when
-    no run logs a dual. Beside the test cost of :func:`plot_curves` it tells a constraint the critic believes met
-    from one the policy meets."""
+    on replay pairs for SAC-family runs, ``Risk(s)`` on the collected batch's states for PPO-family ones) against
+    the threshold d, and the dual weight kappa (for ``dual=statewise`` the mean of kappa(s) over the batch's
+    states), mean and min-max band over seeds; None when no run logs a dual. Beside the test cost of
+    :func:`plot_curves` it tells a constraint the critic believes met from one the policy meets."""
+    from torchrl_scvar.objectives import PPO_ALGORITHMS
+
     plt = pyplot()
     groups = {
         env: {label: runs for label, runs in algorithms.items() if len(read_scalar(runs[0][0], "loss/kappa")[0])}
@@ -184,19 +201,59 @@ def plot_dual(run_dirs, out: Path) -> Path | None:
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
         for label, runs in algorithms.items():
             for axis, name in zip(row, ("loss/risk", "loss/kappa"), strict=True):
-                series = [s for s in (read_scalar(run_dir, name) for run_dir, _ in runs) if len(s[0])]
-                frames, values = pool_seeds(series)
-                line = axis.plot(frames, values.mean(0), linewidth=1, label=_with_seeds(label, len(series)))[0]
+                logged = [(read_scalar(run_dir, name), config) for run_dir, config in runs]
+                logged = [(series, config) for series, config in logged if len(series[0])]
+                frames, values = pool_seeds([series for series, _ in logged])
+                label_with_seeds = _with_seeds(label, [config for _, config in logged])
+                line = axis.plot(frames, values.mean(0), linewidth=1, label=label_with_seeds)[0]
                 axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
-        thresholds = sorted({threshold_of(config) for runs in algorithms.values() for _, config in runs})
-        for threshold in thresholds:
+        configs = [config for runs in algorithms.values() for _, config in runs]
+        for threshold in sorted({_settings(config).threshold for config in configs}):
             row[0].axhline(threshold, linestyle="--", color="black", label=f"threshold d = {threshold:.3g}")
-        row[0].set(title=f"{env}: risk estimate on replay pairs", xlabel="frames", ylabel="Risk(s, a)")
-        row[0].set_yscale("symlog", linthresh=1.0)  # d sits near 1-5; a resolved catastrophe mode near 10-100
-        row[1].set(title=f"{env}: dual weight", xlabel="frames", ylabel="kappa (mean over states)", yscale="log")
-        for axis in row:
-            axis.legend(fontsize=8)
+        families = {config.algorithm in PPO_ALGORITHMS for config in configs}
+        where = {frozenset({False}): "replay pairs", frozenset({True}): "the batch's states"}.get(
+            frozenset(families), "each run's batch"
+        )
+        row[0].set(title=f"{env}: the critic's risk on {where}", xlabel="frames", ylabel="Risk")
+        # Linear up to twice the largest d, logarithmic above: a resolved catastrophe mode reads 10-100.
+        _readable_log_axis(row[0], linear_up_to=2 * max(_settings(config).threshold for config in configs))
+        statewise = any(
+            _settings(config).constraint.for_preset(_settings(config).algorithm).dual == "statewise"
+            for config in configs
+        )
+        ylabel = "kappa(s), mean over the batch" if statewise else "kappa"
+        row[1].set(title=f"{env}: dual weight", xlabel="frames", ylabel=ylabel)
+        _readable_log_axis(row[1])
+        _legend_below(row)
     return save_figure(figure, out / "dual.png")
+
+
+def _legend_below(row) -> None:
+    """Each panel's legend under it, where it covers no curve."""
+    for axis in row:
+        axis.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=2, frameon=False)
+
+
+def risk_name(risk) -> str:
+    """What a risk measure is called in figures: ``"SCVaR_0.1 + excess over d"``, ``"mixture CVaR_0.5"``, ..."""
+    from torchrl_scvar import risk as measures
+
+    alpha = getattr(risk, "alpha", None)
+    level = f"_{alpha:g}" if alpha is not None else ""
+    if isinstance(risk, measures.SteeredRisk):
+        return f"{risk_name(risk.value)} (steered by {risk_name(risk.direction)})"
+    if isinstance(risk, measures.MaxRisk):
+        return f"max({risk_name(risk.first)}, {risk_name(risk.second)})"
+    if isinstance(risk, measures.SCVaR):
+        return f"SCVaR{level}" + (" + excess over d" if risk.excess_over is not None else "")
+    names = {
+        measures.MixtureCVaR: "mixture CVaR",
+        measures.MonteCarloCVaR: "Monte-Carlo CVaR",
+        measures.GaussianCVaR: "Gaussian CVaR",
+        measures.Expectation: "expected cost",
+        measures.UpperConfidenceBound: "mean + k std",
+    }
+    return names.get(type(risk), type(risk).__name__) + level
 
 
 def pairs_along_episode(episode, pairs: int):
@@ -211,16 +268,16 @@ def pairs_along_episode(episode, pairs: int):
 
 def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
     """The GMM critic's cost-return mixture at ``pairs`` state-action pairs along one deterministic episode of the
-    run's final policy: each weighted component, the mixture, SCVaR and the threshold d. None for runs without a
-    GMM critic or a checkpoint."""
+    run's final policy: each weighted component (a triangle at its location, so that a weight-~0 component is seen
+    too), the mixture, the preset's own risk (what its constraint holds under d, named as the preset computes it)
+    and the threshold d. None for runs without a GMM critic or a checkpoint."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from torchrl_scvar.envs import make_env
     from torchrl_scvar.objectives import ALGORITHMS
-    from torchrl_scvar.risk import scvar
     from torchrl_scvar.training.checkpoint import Checkpointer
-    from torchrl_scvar.training.config import resolve_settings
     from torchrl_scvar.training.factories import make_sac_loss
+    from torchrl_scvar.training.settings import resolve_settings
 
     run_dir = Path(run_dir)
     config = OmegaConf.load(run_dir / "config.yaml")
@@ -237,10 +294,11 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
         chosen = pairs_along_episode(episode, pairs)
         pairs = len(chosen)
         loc, scale, weight = loss.cost_distribution(chosen)
-        level = getattr(constraint.risk, "alpha", None) or 1.0
-        risk = scvar(loc, scale, weight, level)
+        risk = loss.risk_of(chosen)
+    name = risk_name(constraint.risk)
     plt = pyplot()
-    figure, axes = plt.subplots(1, pairs, figsize=(3.6 * pairs, 3.2), squeeze=False)
+    colours = [colour for colour in plt.get_cmap("tab10").colors if colour != plt.get_cmap("tab10").colors[3]]
+    figure, axes = plt.subplots(1, pairs, figsize=(4.2 * pairs, 5.6), squeeze=False)
     grid = np.linspace(
         float((loc - 4 * scale).min()), float(max((loc + 4 * scale).max(), constraint.threshold * 1.2)), 400
     )
@@ -250,22 +308,25 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
             mu, sigma, w = float(loc[index, k]), float(scale[index, k]), float(weight[index, k])
             density = w * np.exp(-0.5 * ((grid - mu) / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi))
             total += density
-            axis.plot(grid, density, linewidth=1, label=f"component {k} (w={w:.2f})")
+            colour = colours[k % len(colours)]
+            axis.plot(grid, density, linewidth=1, color=colour, label=f"component {k}: {mu:.3g}±{sigma:.2g}, w={w:.2f}")
+            axis.plot([mu], [0], marker="^", markersize=8, color=colour, clip_on=False)
         axis.plot(grid, total, color="black", linewidth=1.5, label="mixture")
-        axis.axvline(float(risk[index]), color="red", label=f"SCVaR = {float(risk[index]):.3g}")
+        axis.axvline(float(risk[index]), color="red", linewidth=2, label=f"the risk = {float(risk[index]):.3g}")
         axis.axvline(constraint.threshold, color="gray", linestyle="--", label=f"d = {constraint.threshold:.3g}")
-        axis.set(
-            title=f"state-action pair {index + 1} of the episode", xlabel="discounted cost return", ylabel="density"
-        )
-        axis.legend(fontsize=6)
-    figure.suptitle(f"{config.algorithm} on {config.env}: predicted cost distributions")
+        axis.set(title=f"pair {index + 1} along the episode", xlabel="discounted cost return", ylabel="density")
+        axis.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), frameon=False)
+    figure.suptitle(
+        f"{config.algorithm} on {config.env}: the critic's cost-return distribution (triangles: component locations)"
+        f"\nthe risk its constraint holds under d: {name}"
+    )
     return save_figure(figure, out / f"cost_distributions_{run_dir.name}.png")
 
 
 def main(argv=None) -> list[Path]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dirs", nargs="+", type=Path)
-    parser.add_argument("--out", type=Path, default=Path("plots"))
+    parser = command_line(__doc__)
+    parser.add_argument("run_dirs", nargs="+", type=Path, help="run directories (seeds of one algorithm are pooled)")
+    parser.add_argument("--out", type=Path, default=Path("plots"), help="where the PNGs go")
     parser.add_argument("--pairs", type=int, default=4, help="state-action pairs in the cost-distribution figures")
     args = parser.parse_args(argv)
     for run_dir in args.run_dirs:
@@ -278,6 +339,9 @@ def main(argv=None) -> list[Path]:
                 "train with logger.backend=csv (the default), or read a TensorBoard run in TensorBoard"
             )
     args.out.mkdir(parents=True, exist_ok=True)
+    replaced = sorted(path.name for path in args.out.glob("*.png"))
+    if replaced:
+        print(f"{args.out}: figures of the same names are replaced (it holds {', '.join(replaced)})")
     paths = [plot_curves(args.run_dirs, args.out), plot_training_cost_phases(args.run_dirs, args.out)]
     paths += [p for p in [plot_dual(args.run_dirs, args.out)] if p]
     paths += [p for p in (plot_cost_distributions(run_dir, args.out, args.pairs) for run_dir in args.run_dirs) if p]

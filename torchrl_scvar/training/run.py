@@ -6,6 +6,7 @@ checkpoint) is in the recipe, where a reader sees it.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import sys
 import time
@@ -18,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType
 
+from torchrl_scvar.bellman_em import compiled_em_problem
 from torchrl_scvar.training.checkpoint import Checkpointer, CheckpointError, restore_rng_state, rng_state
 from torchrl_scvar.training.common import (
     ProgressBar,
@@ -31,8 +33,9 @@ from torchrl_scvar.training.common import (
     stop_requested,
     trim_logs,
 )
-from torchrl_scvar.training.config import RECIPES, ConfigError, Settings, resolve_settings, validate_config
+from torchrl_scvar.training.config import RECIPES, ConfigError, validate_config
 from torchrl_scvar.training.factories import make_logger, select_device
+from torchrl_scvar.training.settings import Settings, resolve_settings
 from torchrl_scvar.utils import configure_cpu_allocator
 
 __all__ = [
@@ -43,6 +46,7 @@ __all__ = [
     "Run",
     "check_finite_batch",
     "exit_on_config_error",
+    "exit_with_help_if_asked",
     "prepare_run",
 ]
 
@@ -50,6 +54,14 @@ CONFIG_FILE = "config.yaml"
 RESOLVED_FILE = "resolved.yaml"
 STATUS_FILE = "status.json"
 
+
+def _not_the_missing_cuda_notice(record: logging.LogRecord) -> bool:
+    # torch says so whenever it looks for a C++ toolchain on a machine with CUDA files but no GPU: noise on a CPU run.
+    return not record.getMessage().startswith("No CUDA runtime is found")
+
+
+# SACLoss's names for its entropy temperature, logged under names that cannot be read as the risk level alpha.
+LOGGED_NAMES = {"alpha": "entropy_temperature", "loss_alpha": "loss_entropy_temperature"}
 
 # What a resumed run keeps from its stored configuration: changing these would not fit its checkpoint.
 RESUME_FIXED = ("algorithm", "env", "network.hidden_size", "network.hidden_layers", "loss.num_components")
@@ -137,6 +149,35 @@ def exit_on_config_error():
         sys.exit(str(error))
 
 
+def exit_with_help_if_asked(doc: str, config_dir: Path, config_name: str, argv: Sequence[str] | None = None) -> None:
+    """A recipe's ``--help`` (or ``-h``): its docstring and its configuration files as written, with their comments
+    (Hydra's own help prints the composed values without them), then exit; nothing otherwise. ``--hydra-help`` still
+    shows Hydra's flags."""
+    argv = sys.argv[1:] if argv is None else argv
+    if not {"--help", "-h"} & set(argv):
+        return
+    sections = [
+        doc.strip(),
+        "",
+        "Every key below can be set on the command line as key=value (nested: loss.alpha=0.1).",
+    ]
+    for name in ("base.yaml", f"{config_name}.yaml"):
+        sections += ["", f"# ---- {name} ----", _without_hydra_blocks((Path(config_dir) / name).read_text())]
+    print("\n".join(sections))
+    sys.exit(0)
+
+
+def _without_hydra_blocks(text: str) -> str:
+    """A recipe YAML without its top-level ``defaults:`` and ``hydra:`` blocks (Hydra's plumbing, not settings)."""
+    kept, skipping = [], False
+    for line in text.splitlines():
+        if line and not line[0].isspace() and not line.startswith("#"):
+            skipping = line.split(":")[0] in ("defaults", "hydra")
+        if not skipping:
+            kept.append(line)
+    return "\n".join(kept).strip("\n")
+
+
 class Run:
     """One training run: what a recipe's loop needs besides its loss, collector and replay buffer.
 
@@ -175,6 +216,7 @@ class Run:
         self._clock: TrainingClock | None = None
         self._batch_start = 0
         self._batch_dropped = False
+        self._first_update_pending = True
         # (frames, updates) of the last checkpoint and evaluation: the owed updates of a resume change the policy
         # at the same frame count.
         self._saved_at: tuple[int, int] | None = None
@@ -192,6 +234,8 @@ class Run:
         if resumed:
             store_config(config, directory)
         configure_cpu_allocator()
+        if not config.device.startswith("cuda"):
+            logging.getLogger("torch.utils.cpp_extension").addFilter(_not_the_missing_cuda_notice)
         if config.threads is not None:
             torch.set_num_threads(config.threads)
         seed_everything(config.seed)
@@ -336,10 +380,24 @@ class Run:
         counts it in :attr:`updates` when the loop comes back for the next; a stop request ends it, and the updates
         not taken stay in :attr:`updates_owed` (checkpointed, taken first on resume)."""
         self.updates_owed += count
+        if self.updates_owed and self._first_update_pending:
+            self._first_update_pending = False
+            if self._progress is not None and self._first_update_compiles():
+                self._progress.show_phase("compiling")
         while self.updates_owed and not self.stop_requested:
             yield self.updates
             self.updates += 1
             self.updates_owed -= 1
+
+    def _first_update_compiles(self) -> bool:
+        """Whether this process's first update compiles (a compiled update, or a GMM critic's Bellman-EM): it then
+        takes ~20 s longer than the others, which the progress bar says."""
+        if self.config.compile.compile:
+            return True
+        if self.settings.algorithm.cost_critic != "gmm":
+            return False
+        chosen = self.settings.constraint.compiled_em
+        return chosen if chosen is not None else compiled_em_problem(self.device.type) is None
 
     def log(self, prefix: str, values: Mapping) -> None:
         log_scalars(self.logger, prefix, values, self.frames)
@@ -355,7 +413,8 @@ class Run:
             return
         for values in (out, diagnostics):
             if values is not None:
-                self.log("loss", values.detach())
+                values = values.detach()
+                self.log("loss", {LOGGED_NAMES.get(key, key): value for key, value in values.items()})
         statistics = episode_statistics(data, self.settings.cost_limit)
         self.log("train", statistics)
         rates = self._clock.tick(self.frames, self.updates)

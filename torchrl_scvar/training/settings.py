@@ -1,0 +1,115 @@
+"""A checked recipe configuration resolved once, with the environment's facts (D, T, d, the cost-return range), into
+the :class:`Settings` everything downstream reads."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from torchrl_scvar.envs import ENVS, EnvInfo
+from torchrl_scvar.objectives import ALGORITHMS, PPO_ALGORITHMS, Algorithm, ConstraintOptions, task_constraint
+
+__all__ = ["Settings", "resolve_settings"]
+
+
+@dataclass(frozen=True)
+class Settings:
+    """A run's configuration resolved with its environment's facts: what every part of a run reads."""
+
+    config: Mapping
+    """The recipe configuration as stored in the run directory."""
+    algorithm: Algorithm
+    env: EnvInfo
+    cost_limit: float
+    """D: ``cost_limit``, else the env's."""
+    horizon: int
+    """T: ``horizon``, else the env's."""
+    threshold: float
+    """d: ``threshold``, else Eq. 19 from D, T and gamma."""
+    hidden: tuple[int, ...]
+    """The hidden layer sizes of every network."""
+    constraint: ConstraintOptions
+    """The preset's constraint settings from the ``loss`` section (the GMM head's ``loc_range`` defaults to the
+    env's range of discounted cost returns)."""
+
+    def resolved(self) -> dict[str, object]:
+        """The values a run uses where its configuration says null (the preset's, the env's, Eq. 19's), flat:
+        what the run directory and the loggers' hyperparameters record."""
+        algorithm = self.algorithm
+        options = self.constraint.for_preset(algorithm)
+        values = {
+            "algorithm": self.config["algorithm"],
+            "env": self.config["env"],
+            "seed": self.config["seed"],
+            "gamma": self.config["gamma"],
+            "cost_limit": self.cost_limit,
+            "horizon": self.horizon,
+            "threshold": self.threshold,
+            "total_frames": self.config["collector"]["total_frames"],
+        }
+        if not algorithm.constrained:
+            return values
+        values.update(
+            cost_critic=algorithm.cost_critic,
+            risk=algorithm.risk,
+            alpha=algorithm.alpha if options.alpha is None else options.alpha,
+            dual=options.dual,
+            dual_signal=options.dual_signal,
+            normalize_actor=options.normalize_actor,
+            actor_risk=options.actor_risk,
+            augmented_scale=algorithm.augmented_scale if options.augmented_scale is None else options.augmented_scale,
+            nonnegative_coefficient=(
+                algorithm.nonnegative_coefficient
+                if options.nonnegative_coefficient is None
+                else options.nonnegative_coefficient
+            ),
+        )
+        if algorithm.cost_critic == "gmm":
+            values.update(
+                {name: getattr(options, name) for name in ("num_components", "blend", "num_samples", "loc_range")},
+                regression=options.regression,
+                weight_floor=options.weight_floor,
+                scvar_excess=options.scvar_excess,
+                reseed_dead=options.reseed_dead,
+                nonnegative_loc=options.nonnegative_loc,
+                positive_map=options.positive_map,
+            )
+        return {key: list(value) if isinstance(value, tuple) else value for key, value in values.items()}
+
+
+def resolve_settings(config: Mapping) -> Settings:
+    """The :class:`Settings` of a validated recipe configuration."""
+    info = ENVS[config["env"]]
+    gamma = config["gamma"]
+    task = task_constraint(
+        info, gamma, cost_limit=config["cost_limit"], horizon=config["horizon"], threshold=config["threshold"]
+    )
+    hidden = (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
+    loss = config["loss"]
+    options = ConstraintOptions(
+        alpha=loss["alpha"],
+        hidden=hidden,
+        num_components=loss["num_components"],
+        regression=loss["regression"],
+        blend=loss["blend"],
+        num_samples=loss["num_samples"],
+        weight_floor=loss["weight_floor"],
+        scvar_excess=loss.get("scvar_excess"),  # absent from runs stored before the option
+        reseed_dead=loss["reseed_dead"],
+        nonnegative_loc=loss["nonnegative_loc"],
+        positive_map=loss.get("positive_map"),  # absent from runs stored before the option
+        augmented_scale=loss["augmented_scale"],
+        nonnegative_coefficient=loss["nonnegative_coefficient"],
+        **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
+        loc_range=tuple(loss["loc_range"] or task.loc_range),
+        compiled_em=config["compile"]["bellman_em"],
+        # The PPO recipe's dual_signal is SafePPOLoss's own (states, initial, episode_cost).
+        **(
+            {key: loss.get(key) for key in ("dual_signal", "normalize_actor", "actor_risk")}
+            | {key: loss[key] for key in ("dual_window", "dual_warmup_frames") if key in loss}
+            if config["algorithm"] in ALGORITHMS
+            else {}
+        ),
+    )
+    algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
+    return Settings(config, algorithm, info, task.cost_limit, task.horizon, task.threshold, hidden, options)
