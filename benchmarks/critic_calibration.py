@@ -56,7 +56,8 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
     from torchrl_scvar.envs import make_env
     from torchrl_scvar.mixture import mixture_moments
     from torchrl_scvar.training.checkpoint import Checkpointer
-    from torchrl_scvar.training.factories import make_replay_buffer, make_sac_loss
+    from torchrl_scvar.training.export import load_run
+    from torchrl_scvar.training.factories import make_replay_buffer
     from torchrl_scvar.training.settings import resolve_settings
 
     torch.set_num_threads(1)
@@ -68,11 +69,11 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
     if settings.algorithm.cost_critic is None:  # from the preset table, before building env and networks
         return None
     env = make_env(config.env, seed=seed, num_envs=1)
-    loss, actor = make_sac_loss(settings, env)
     with tempfile.TemporaryDirectory() as scratch:
         replay = make_replay_buffer(config, scratch)
-        loss.load_state_dict(Checkpointer(run_dir).load(replay_buffer=replay)["agent"]["loss"])
+        loaded = load_run(run_dir, replay_buffer=replay)
         replay_batch = replay.sample(min(replay_pairs, len(replay)))
+    loss, actor = loaded.loss, loaded.actor
     gamma, threshold = float(config.gamma), settings.threshold
     realized, predicted, risk, episode_costs, first = [], [], [], [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -29,23 +29,21 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from benchmarks.readme import markers, replace_block
 from recipes import compose_config
 from recipes.sac_scvar import train
-from torchrl_scvar.envs import RiskToyEnv, make_env
+from torchrl_scvar.envs import RiskToyEnv
 from torchrl_scvar.envs.make import TOY_OPTIONS, env_info
 from torchrl_scvar.envs.spread_toy import SpreadRiskToyEnv, cost_return_risk
 from torchrl_scvar.objectives.cost_critics import GMMCostCritic
 from torchrl_scvar.risk import mixture_cvar
 from torchrl_scvar.training.checkpoint import Checkpointer
-from torchrl_scvar.training.factories import make_sac_loss
+from torchrl_scvar.training.export import load_run
 from torchrl_scvar.training.plot import main as plot_main
 from torchrl_scvar.training.plot import read_scalar
-from torchrl_scvar.training.settings import resolve_settings
 from torchrl_scvar.utils import command_line
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -163,9 +161,8 @@ def _format_mixture(loc, scale, weight) -> str:
 
 
 def outcome(run_dir: Path, label: str, seed: int) -> Outcome:
-    config = OmegaConf.load(run_dir / "config.yaml")
-    loss, actor = make_sac_loss(resolve_settings(config), make_env(config.env))
-    loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
+    loaded = load_run(run_dir)
+    config, loss, actor = loaded.config, loaded.loss, loaded.actor
     state, actions = _probes(config.env)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         action = actor(TensorDict({"observation": state[:1]}, [1]))["action"].item()

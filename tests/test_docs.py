@@ -47,3 +47,21 @@ def test_the_spread_toys_optima_quoted_in_its_docstring_and_docs_envs_are_the_co
     assert f"d = {threshold:.3f} and alpha = {ALPHA:g}" in " ".join(envs.split())
     for speed in speeds:
         assert speed in envs
+
+
+def _modules_with_examples():
+    import importlib
+
+    names = []
+    for path in sorted((ROOT / "torchrl_scvar").rglob("*.py")):
+        if "Examples:" in path.read_text():
+            names.append(".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"))
+    return [importlib.import_module(name) for name in names]
+
+
+@pytest.mark.parametrize("module", _modules_with_examples(), ids=lambda module: module.__name__)
+def test_every_examples_block_of_the_library_runs_as_written(module):
+    import doctest
+
+    result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE, verbose=False)
+    assert result.attempted > 0 and result.failed == 0, result

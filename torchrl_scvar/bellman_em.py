@@ -214,9 +214,17 @@ class BellmanEMEstimator(TensorDictModuleBase):
         write them; the target is written to ``target_loc``, ``target_scale``, ``target_weight``.
 
     Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_scvar.bellman_em import BellmanEMEstimator
         >>> estimator = BellmanEMEstimator(gamma=0.99, blend=0.6, num_samples=500)
-        >>> estimator.set_keys(loc="cost_loc", scale="cost_scale", weight="cost_weight")
-        >>> td = estimator(td)  # writes "target_loc", "target_scale", "target_weight"
+        >>> _ = estimator.set_keys(loc="cost_loc", scale="cost_scale", weight="cost_weight")
+        >>> mixture = {"cost_loc": torch.tensor([[0.0, 5.0]]), "cost_scale": torch.ones(1, 2),
+        ...            "cost_weight": torch.tensor([[0.9, 0.1]])}
+        >>> step = {"cost": torch.ones(1, 1), "terminated": torch.zeros(1, 1, dtype=torch.bool)}
+        >>> td = estimator(TensorDict({**mixture, "next": {**mixture, **step}}, [1]))
+        >>> td["target_loc"].shape, round(td["target_weight"].sum().item(), 5)  # a mixture of K = 2 per pair
+        (torch.Size([1, 2]), 1.0)
     """
 
     @dataclass

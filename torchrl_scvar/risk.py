@@ -134,6 +134,15 @@ def scvar(
 
     Returns:
         ``[*batch]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_scvar import scvar
+        >>> loc, scale, weight = torch.tensor([[0.0, 5.0]]), torch.tensor([[1.0, 0.5]]), torch.tensor([[0.9, 0.1]])
+        >>> scvar(loc, scale, weight, alpha=0.1)  # the rare component's CVaR, whatever its weight
+        tensor([5.8775])
+        >>> scvar(loc, scale, weight, alpha=0.1, excess_over=2.0)  # plus 0.1 * (5.8775 - 2) + 0.9 * (1.7550 - 2)_+
+        tensor([6.2652])
     """
     check_mixture(loc, scale, weight)
     check_probability(weight_floor, "weight_floor", low_open=False, high_open=True)
@@ -346,29 +355,44 @@ class UpperConfidenceBound(RiskMeasure):
         return f"k={self.k}, correction={self.correction}"
 
 
-class MaxRisk(RiskMeasure):
-    """The larger of two measures, e.g. ``MaxRisk(SCVaR(0.1), MixtureCVaR(0.1))``, which is at least both the
-    SCVaR and the exact mixture CVaR (docs/paper_errata.md §2)."""
+class _TwoMeasures(RiskMeasure):
+    """A measure made of two (named by ``_names``): it has a tail level where either has, and passes a per-sample
+    level to each measure that has one."""
 
-    def __init__(self, first: RiskMeasure, second: RiskMeasure) -> None:
+    _names: tuple[str, str]
+
+    def __init__(self, *measures: RiskMeasure) -> None:
         super().__init__()
-        for name, measure in (("first", first), ("second", second)):
+        for name, measure in zip(self._names, measures, strict=True):
             if not isinstance(measure, RiskMeasure):
                 raise ValueError(f"{name} must be a RiskMeasure; got {type(measure).__name__}.")
-        self.first, self.second = first, second
-        self.uses_alpha = first.uses_alpha or second.uses_alpha
+            setattr(self, name, measure)
+        self.uses_alpha = any(measure.uses_alpha for measure in measures)
 
     @property
     def alpha(self) -> float | None:
-        return getattr(self.first, "alpha", None) or getattr(self.second, "alpha", None)
+        return next((level for name in self._names if (level := getattr(getattr(self, name), "alpha", None))), None)
+
+    def _read(self, measure: RiskMeasure, loc, scale, weight, alpha) -> Tensor:
+        return measure(loc, scale, weight, alpha if measure.uses_alpha else None)
+
+
+class MaxRisk(_TwoMeasures):
+    """The larger of two measures, e.g. ``MaxRisk(SCVaR(0.1), MixtureCVaR(0.1))``, which is at least both the
+    SCVaR and the exact mixture CVaR (docs/paper_errata.md §2)."""
+
+    _names = ("first", "second")
+
+    def __init__(self, first: RiskMeasure, second: RiskMeasure) -> None:
+        super().__init__(first, second)
 
     def forward(self, loc, scale, weight, alpha=None):
-        first = self.first(loc, scale, weight, alpha if self.first.uses_alpha else None)
-        second = self.second(loc, scale, weight, alpha if self.second.uses_alpha else None)
-        return torch.maximum(first, second)
+        return torch.maximum(
+            self._read(self.first, loc, scale, weight, alpha), self._read(self.second, loc, scale, weight, alpha)
+        )
 
 
-class SteeredRisk(RiskMeasure):
+class SteeredRisk(_TwoMeasures):
     """The value of one measure with the gradient of another: ``direction + (value - direction).detach()``.
 
     What the constraint and its dual read is ``value`` (e.g. :class:`SCVaR`); where the actor steps is set by
@@ -380,23 +404,28 @@ class SteeredRisk(RiskMeasure):
     functional of the whole mixture, such as its exact CVaR, is identified and sees the weights.
 
     Without autograd (the dual's and the diagnostics' reads) only ``value`` is computed.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_scvar import MixtureCVaR, SCVaR, SteeredRisk
+        >>> loc, scale = torch.tensor([[0.0, 5.0]]), torch.tensor([[1.0, 0.5]])
+        >>> weight = torch.tensor([[0.9, 0.1]], requires_grad=True)
+        >>> risk = SteeredRisk(SCVaR(0.1), MixtureCVaR(0.1))(loc, scale, weight)
+        >>> risk  # SCVaR's value
+        tensor([5.8775], grad_fn=<AddBackward0>)
+        >>> risk.sum().backward()
+        >>> weight.grad[0, 1] > 0  # the mixture CVaR's gradient: a heavier crash component is riskier
+        tensor(True)
     """
 
-    def __init__(self, value: RiskMeasure, direction: RiskMeasure) -> None:
-        super().__init__()
-        for name, measure in (("value", value), ("direction", direction)):
-            if not isinstance(measure, RiskMeasure):
-                raise ValueError(f"{name} must be a RiskMeasure; got {type(measure).__name__}.")
-        self.value, self.direction = value, direction
-        self.uses_alpha = value.uses_alpha or direction.uses_alpha
+    _names = ("value", "direction")
 
-    @property
-    def alpha(self) -> float | None:
-        return getattr(self.value, "alpha", None) or getattr(self.direction, "alpha", None)
+    def __init__(self, value: RiskMeasure, direction: RiskMeasure) -> None:
+        super().__init__(value, direction)
 
     def forward(self, loc, scale, weight, alpha=None):
-        value = self.value(loc, scale, weight, alpha if self.value.uses_alpha else None)
+        value = self._read(self.value, loc, scale, weight, alpha)
         if not (torch.is_grad_enabled() and any(t.requires_grad for t in (loc, scale, weight))):
             return value
-        direction = self.direction(loc, scale, weight, alpha if self.direction.uses_alpha else None)
+        direction = self._read(self.direction, loc, scale, weight, alpha)
         return direction + (value - direction).detach()

@@ -18,9 +18,8 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 28, trim_threshold: int =
     PyTorch's CPU tensors come from ``malloc``. With glibc's defaults, buffers above ~128 KiB are mapped fresh
     from the OS and unmapped on free, so every large temporary (a ``[256, 4, 500]`` EM buffer, a ``[256, 256]``
     activation) page-faults anew on each update. Raising the mmap and trim thresholds keeps that memory in the
-    heap. Measured on a 2-core VM: the Bellman-EM target of batch 256, M = 500, K = 4 went from ~4.4 ms to
-    ~2.8 ms; see ``docs/benchmarks.md``. Process-wide and irreversible, so it is called by the recipes and
-    benchmarks, never on import. The same effect from the shell:
+    heap, which makes the eager Bellman-EM target markedly faster (docs/benchmarks.md). Process-wide and
+    irreversible, so it is called by the recipes and benchmarks, never on import. The same effect from the shell:
     ``MALLOC_MMAP_THRESHOLD_=268435456 MALLOC_TRIM_THRESHOLD_=1073741824``.
 
     Returns:

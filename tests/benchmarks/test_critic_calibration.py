@@ -19,7 +19,7 @@ def test_the_cost_to_go_is_the_discounted_sum_of_the_costs_ahead():
     assert torch.allclose(critic_calibration.discounted_cost_to_go(cost, gamma), direct, atol=1e-5)
 
 
-def test_a_cells_critic_is_read_along_test_episodes_and_at_its_replay_pairs(tmp_path, monkeypatch):
+def test_a_cells_critic_is_read_along_test_episodes_and_at_its_replay_pairs(tmp_path):
     runs, results = tmp_path / "runs", tmp_path / "results" / "paper"
     grid = paper_runs.Grid(
         tuple(paper_runs.Cell("RiskToy", algorithm, 0, 256, (), algorithm) for algorithm in ("sac", "sac_lag"))
@@ -27,8 +27,8 @@ def test_a_cells_critic_is_read_along_test_episodes_and_at_its_replay_pairs(tmp_
     for cell in grid.cells:
         train(toy_config(runs / cell.name, f"algorithm={cell.algorithm}"))
         (results / cell.name).mkdir(parents=True)
-        (results / cell.name / "summary.json").write_text("{}")
-    monkeypatch.setattr(paper_runs, "GRID", grid)
+        summary = {"cell": cell.name, "label": cell.label}
+        (results / cell.name / "summary.json").write_text(json.dumps(summary))
     written = critic_calibration.main(["--runs", str(runs), "--results", str(results)])
     assert written == [results / "RiskToy-sac_lag-s0-0k" / "critic.json"]  # sac has no cost critic
     numbers = json.loads(written[0].read_text())

@@ -21,7 +21,8 @@ from torchrl.envs import (
     UnsqueezeTransform,
 )
 from torchrl.envs.libs.gym import default_info_dict_reader, set_gym_backend
-from torchrl.envs.transforms.utils import _get_reset
+
+from torchrl_scvar._torchrl_internals import reset_mask
 
 __all__ = ["ENVS", "EnvInfo", "EpisodeCostSum", "check_cost_spec", "env_info", "make_env"]
 
@@ -118,7 +119,7 @@ class EpisodeCostSum(RewardSum):
             if value is None:
                 value = self.parent.full_observation_spec[in_key].zero()
             else:
-                value = torch.where(expand_as_right(~_get_reset(reset_key, tensordict), value), value, 0.0)
+                value = torch.where(expand_as_right(~reset_mask(reset_key, tensordict), value), value, 0.0)
             tensordict_reset.set(out_key, value)
         return tensordict_reset
 

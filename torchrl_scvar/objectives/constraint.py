@@ -23,8 +23,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule
-from torchrl.objectives.utils import _vmap_func
 
+from torchrl_scvar._torchrl_internals import vmapped
 from torchrl_scvar._validation import (
     check_batch_entry,
     check_choice,
@@ -278,7 +278,7 @@ class ConstraintHost:
             create_target_params=True,
         )
         self._vmap_cost_critic = (
-            _vmap_func(self.cost_critic_network, (None, 0), randomness="different") if members > 1 else None
+            vmapped(self.cost_critic_network, (None, 0), randomness="different") if members > 1 else None
         )
         first_layer = next((m for m in constraint.cost_critic.network.modules() if isinstance(m, nn.Linear)), None)
         self._cost_critic_in_features = None if first_layer is None else first_layer.in_features

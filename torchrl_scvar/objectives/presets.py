@@ -415,11 +415,13 @@ def task_constraint(
     threshold: float | None = None,
 ) -> TaskConstraint:
     """The :class:`TaskConstraint` of a known env (a name of :data:`~torchrl_scvar.envs.ENVS`, or its
-    :class:`~torchrl_scvar.envs.EnvInfo`), the env's D and T unless given; what the recipes use. E.g.::
+    :class:`~torchrl_scvar.envs.EnvInfo`), the env's D and T unless given; what the recipes use.
 
-        task = task_constraint("RiskToy", gamma=0.99)
-        loss = make_safe_sac_loss("gmm_ssac", actor, qvalue, observation_dim=16, action_dim=1,
-                                  threshold=task.threshold, options=ConstraintOptions(loc_range=task.loc_range))
+    Examples:
+        >>> from torchrl_scvar.objectives import task_constraint
+        >>> task = task_constraint("RiskToy", gamma=0.99)
+        >>> task.cost_limit, task.horizon, round(task.threshold, 4), task.loc_range
+        (1.0, 10, 0.9562, (0.0, 1.25))
     """
     info = env if isinstance(env, EnvInfo) else env_info(env)
     check_probability(gamma, "gamma")
@@ -585,6 +587,26 @@ def make_safe_sac_loss(
         cost_limit: D, the episodic cost limit, needed by a measured ``dual_signal`` (``sac_pid``,
             ``gmm_ssac_measured``): feed it with ``loss.observe_episodes(batch, frames)`` once per collected batch.
         sac_kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments.
+
+    Examples:
+        >>> from torchrl_scvar.envs import make_env
+        >>> from torchrl_scvar.modules import make_actor, make_qvalue
+        >>> from torchrl_scvar.objectives import ConstraintOptions, make_safe_sac_loss, task_constraint
+        >>> env = make_env("RiskToy", num_envs=4, seed=0)
+        >>> observation_dim, action_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+        >>> task = task_constraint("RiskToy", gamma=0.99)
+        >>> loss = make_safe_sac_loss(
+        ...     "gmm_ssac",
+        ...     make_actor(observation_dim, env.action_spec_unbatched, (32,)),
+        ...     make_qvalue(observation_dim, action_dim, (32,)),
+        ...     observation_dim=observation_dim,
+        ...     action_dim=action_dim,
+        ...     threshold=task.threshold,
+        ...     options=ConstraintOptions(hidden=(32,), num_samples=64, loc_range=task.loc_range),
+        ... )
+        >>> out = loss(env.rollout(8, break_when_any_done=False).reshape(-1))
+        >>> sorted(key for key in out.keys() if key.startswith("loss_"))
+        ['loss_actor', 'loss_alpha', 'loss_cost_critic', 'loss_lagrange', 'loss_qvalue']
     """
     _check_family(algorithm, ALGORITHMS, "make_safe_sac_loss", PPO_ALGORITHMS, "make_safe_ppo_loss")
     threshold = _required_threshold(algorithm, threshold)

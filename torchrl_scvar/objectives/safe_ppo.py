@@ -23,7 +23,7 @@ batch, from the critic and its target copy as they stand then: for GMM-SPPO the 
 critic's mixture at s', Bellman-mapped, blended with the current one at s, one EM step from the current one), for
 PPO-Lag the TD(0) value, for CVaR-PPO WC-SAC's mean and variance targets. The epochs then regress on them
 minibatch by minibatch, in either regression mode of the GMM critic. This costs one Bellman-EM pass per batch
-instead of one per minibatch (~2 ms each on CPU, a fifth of a 64-sample PPO update: ``benchmarks/bench_ppo.py``).
+instead of one per minibatch (docs/benchmarks.md, "Per-update cost of GMM-SPPO").
 """
 
 from __future__ import annotations

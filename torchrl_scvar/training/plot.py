@@ -276,8 +276,7 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
     from torchrl_scvar.envs import make_env
     from torchrl_scvar.objectives import ALGORITHMS
     from torchrl_scvar.training.checkpoint import Checkpointer
-    from torchrl_scvar.training.factories import make_sac_loss
-    from torchrl_scvar.training.settings import resolve_settings
+    from torchrl_scvar.training.export import load_run
 
     run_dir = Path(run_dir)
     config = OmegaConf.load(run_dir / "config.yaml")
@@ -286,8 +285,8 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
     if Checkpointer(run_dir).latest() is None:
         return None
     env = make_env(config.env, seed=config.seed, num_envs=config.collector.num_envs)
-    loss, actor = make_sac_loss(resolve_settings(config), env)
-    loss.load_state_dict(Checkpointer(run_dir).load()["agent"]["loss"])
+    loaded = load_run(run_dir)
+    loss, actor = loaded.loss, loaded.actor
     constraint = loss.constraint
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         episode = env.rollout(int(config.horizon or env.horizon), actor)

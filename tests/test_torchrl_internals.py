@@ -1,0 +1,27 @@
+"""The TorchRL internals the package relies on exist in the installed TorchRL, which is the release they were
+written against (torchrl_scvar/_torchrl_internals.py): an upgrade that moves one fails here, naming it."""
+
+import torchrl
+from torchrl.objectives import ClipPPOLoss, SACLoss
+
+from tests.objectives.helpers import OBSERVATION_DIM, make_networks
+from torchrl_scvar import _torchrl_internals as internals
+from torchrl_scvar.modules import make_value
+
+
+def test_the_installed_torchrl_is_the_release_the_internals_are_written_against():
+    assert torchrl.__version__.startswith(internals.TORCHRL_RELEASE + "."), torchrl.__version__
+
+
+def test_every_internal_attribute_the_losses_read_is_there():
+    actor, qvalue = make_networks()
+    sac = SACLoss(actor, qvalue)
+    ppo = ClipPPOLoss(actor, make_value(OBSERVATION_DIM, (8,)))
+    missing = [
+        name for name in internals.LOSS_MODULE_ATTRIBUTES + internals.SAC_LOSS_ATTRIBUTES if not hasattr(sac, name)
+    ]
+    missing += [
+        name for name in internals.LOSS_MODULE_ATTRIBUTES + internals.PPO_LOSS_ATTRIBUTES if not hasattr(ppo, name)
+    ]
+    assert not missing
+    assert callable(internals.reset_mask) and callable(internals.vmapped)
