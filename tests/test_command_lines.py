@@ -12,7 +12,12 @@ ROOT = Path(__file__).resolve().parents[1]
 TOOLS = [
     "torchrl_scvar.training.plot",
     "torchrl_scvar.training.export",
-    *sorted(f"benchmarks.{path.stem}" for path in (ROOT / "benchmarks").glob("*.py") if "main" in path.read_text()),
+    *sorted(
+        f"{folder}.{path.stem}"
+        for folder in ("benchmarks", "experiments")
+        for path in (ROOT / folder).glob("*.py")
+        if "def main(" in path.read_text()
+    ),
 ]
 
 

@@ -35,7 +35,7 @@ def test_every_relative_link_resolves_inside_the_repository(page):
 
 def test_the_spread_toys_optima_quoted_in_its_docstring_and_docs_envs_are_the_computed_ones():
     """One set of numbers in two places (the env's docstring and docs/envs.md): both must be what the code gives."""
-    from benchmarks.toy_demo import ALPHA
+    from experiments.toy_demo import ALPHA
     from torchrl_scvar.envs import spread_toy
     from torchrl_scvar.objectives import discounted_threshold
 

@@ -5,7 +5,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("torchrl_scvar", "benchmarks", "recipes")
+PACKAGES = ("torchrl_scvar", "benchmarks", "experiments", "recipes")
 
 
 def module_graph() -> dict[str, set[str]]:

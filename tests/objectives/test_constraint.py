@@ -129,6 +129,18 @@ def test_constrained_loss_adds_the_penalty_to_the_base_actor_loss_and_updates_ev
         torch.testing.assert_close(new.data, target.data)
 
 
+def test_constrained_loss_divides_the_actor_loss_by_one_plus_its_coefficient_when_asked():
+    loss, actor = make_td3(with_constraint=True)
+    batch = bandit_batch(64)
+    torch.manual_seed(1)
+    plain = loss(batch.clone())["loss_actor"]
+    loss.constraint.normalize_actor = True
+    torch.manual_seed(1)
+    normalized = loss(batch.clone())["loss_actor"]
+    coefficient = loss.constraint.actor_risk_weight(loss.risk_of(batch))
+    torch.testing.assert_close(normalized, plain / (1 + coefficient))
+
+
 def test_constrained_loss_rejects_mismatched_action_keys():
     loss, actor = make_td3(with_constraint=True)
     with pytest.raises(ValueError, match="the constraint reads the action at 'act'"):

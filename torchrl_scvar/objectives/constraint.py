@@ -479,8 +479,9 @@ class ConstrainedLoss(ConstraintHost):
     ``actor_network_params`` (TD3, DDPG, ...): build the class with :func:`constrained`.
 
     The output is the base loss's, plus the constraint's terms (:meth:`ConstraintHost.constraint_terms`) and
-    ``actor_risk_weight``, and ``loss_actor`` gains ``coefficient * mean Risk(s, pi(s))``. The actor runs once more
-    on s (with gradient, for the penalty) and on s' (without, for the cost critic's bootstrap action) in
+    ``actor_risk_weight``, and ``loss_actor`` gains ``coefficient * mean Risk(s, pi(s))`` (then divided by ``1 +
+    coefficient``, its batch mean for kappa(s), where the constraint's ``normalize_actor`` says so). The actor runs
+    once more on s (with gradient, for the penalty) and on s' (without, for the cost critic's bootstrap action) in
     ``exploration_type``. Every target, the base's and the cost critic's, is a direct child, so one
     ``SoftUpdate(loss)`` updates them all.
 
@@ -551,7 +552,11 @@ class ConstrainedLoss(ConstraintHost):
         policy_input.set(action_key, self._act(tensordict))
         coefficient = self.constraint.actor_risk_weight(risk_data, self._dual_observation(tensordict))
         risk_policy = self.risk_of(policy_input)
-        out.set("loss_actor", out.get("loss_actor") + (coefficient * risk_policy).mean())
+        loss_actor = out.get("loss_actor") + (coefficient * risk_policy).mean()
+        if self.constraint.normalize_actor:
+            # The base loss comes reduced: one divisor, exact for one kappa, the batch mean for kappa(s).
+            loss_actor = loss_actor / (1 + coefficient.mean())
+        out.set("loss_actor", loss_actor)
         terms = self.constraint_terms(
             critic_batch,
             prediction,

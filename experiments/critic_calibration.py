@@ -11,11 +11,11 @@ of its replay buffer:
 Gaps between these numbers say where a constraint that the dual believes met differs from the one the test
 episodes pay: a critic that underestimates the test policy's cost, or a replay average that dilutes it.
 
-    python -m benchmarks.critic_calibration [--cells 'HopperVelocity-*']   # again, for finished cells
+    python -m experiments.critic_calibration [--cells 'HopperVelocity-*']   # again, for finished cells
 
 ``paper_runs`` runs it as each cell finishes, into the cell's ``results/paper/<cell>/critic.json``; this command
 (re)writes it for finished cells whose checkpoint is still in the run directory, and
-``python -m benchmarks.paper_runs report`` prints them in its report (docs/results.md with ``--docs``).
+``python -m experiments.paper_runs report`` prints them in its report (docs/results.md with ``--docs``).
 """
 
 from __future__ import annotations

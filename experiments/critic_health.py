@@ -4,7 +4,7 @@ what their critics log: the mean component weights, the number of dead component
 state-action pair, the share of pairs whose SCVaR arg-max is a dead component, the mean risk at the batch's
 actions and kappa.
 
-    python -m benchmarks.critic_health [--frames 30000] [--parallel 2] [--docs]
+    python -m experiments.critic_health [--frames 30000] [--parallel 2] [--docs]
 
 Runs go to runs/critic_health/<preset> (resumable: a stopped run continues from its checkpoint); the figure to
 runs/critic_health/critic_health.png, and with ``--docs`` to docs/images/critic_health.png with its numbers in

@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-import benchmarks.critic_calibration as critic_calibration
-import benchmarks.paper_runs as paper_runs
+import experiments.critic_calibration as critic_calibration
+import experiments.paper_runs as paper_runs
 from recipes.sac_scvar import train
 from tests.training.helpers import toy_config
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-import benchmarks.paper_runs as paper_runs
-from benchmarks import readme
+import experiments.paper_runs as paper_runs
+from experiments import readme
 from tests.training.helpers import toy_command_line
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from benchmarks import scores
+from experiments import scores
 
 
 def write_scalar(run_dir, name, rows):
