@@ -1,13 +1,7 @@
 """TorchRL loss modules: the risk constraint, safe SAC and PPO, any TorchRL loss constrained, and the presets."""
 
-from torchrl_scvar.objectives.constraint import (
-    DUALS,
-    ConstrainedLoss,
-    ConstraintHost,
-    CostConstraint,
-    constrained,
-    discounted_threshold,
-)
+from torchrl_scvar.objectives.constrained import ConstrainedLoss, constrained
+from torchrl_scvar.objectives.constraint import DUALS, CostConstraint, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import (
     REGRESSIONS,
     CostCritic,
@@ -16,6 +10,7 @@ from torchrl_scvar.objectives.cost_critics import (
     GMMCostCritic,
     ScalarCostCritic,
 )
+from torchrl_scvar.objectives.host import ConstraintHost
 from torchrl_scvar.objectives.lagrange import (
     MEASURED_SIGNALS,
     LagrangeMultiplier,

@@ -39,7 +39,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
 from torchrl_scvar._validation import check_choice, validation
-from torchrl_scvar.objectives.constraint import ConstraintHost, CostConstraint
+from torchrl_scvar.objectives.constraint import CostConstraint
+from torchrl_scvar.objectives.host import ConstraintHost
 
 __all__ = ["DUAL_SIGNALS", "SafePPOLoss"]
 

@@ -14,7 +14,8 @@ from torchrl.objectives import SACLoss
 from torchrl.objectives.sac import compute_rsample_log_prob
 
 from torchrl_scvar._validation import validation
-from torchrl_scvar.objectives.constraint import ConstraintHost, CostConstraint
+from torchrl_scvar.objectives.constraint import CostConstraint
+from torchrl_scvar.objectives.host import ConstraintHost
 
 __all__ = ["SafeSACLoss"]
 

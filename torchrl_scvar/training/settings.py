@@ -3,6 +3,7 @@ the :class:`Settings` everything downstream reads."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -86,30 +87,22 @@ def resolve_settings(config: Mapping) -> Settings:
     )
     hidden = (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
     loss = config["loss"]
+    # Every ConstraintOptions field is the loss section's key of the same name (a run stored before an option
+    # existed lacks its key, and gets the default), but for three that come from elsewhere, and the PPO recipe's
+    # dual_signal, which is SafePPOLoss's own (states, initial, episode_cost).
+    elsewhere = {
+        "hidden": hidden,
+        "loc_range": tuple(loss.get("loc_range") or task.loc_range),
+        "compiled_em": config["compile"]["bellman_em"],
+    }
+    not_options = () if config["algorithm"] in ALGORITHMS else ("dual_signal",)
     options = ConstraintOptions(
-        alpha=loss["alpha"],
-        hidden=hidden,
-        num_components=loss["num_components"],
-        regression=loss["regression"],
-        blend=loss["blend"],
-        num_samples=loss["num_samples"],
-        weight_floor=loss["weight_floor"],
-        scvar_excess=loss.get("scvar_excess"),  # absent from runs stored before the option
-        reseed_dead=loss["reseed_dead"],
-        nonnegative_loc=loss["nonnegative_loc"],
-        positive_map=loss.get("positive_map"),  # absent from runs stored before the option
-        augmented_scale=loss["augmented_scale"],
-        nonnegative_coefficient=loss["nonnegative_coefficient"],
-        **{key: loss[key] for key in ("dual", "dual_cap", "dual_warmup") if key in loss},
-        loc_range=tuple(loss["loc_range"] or task.loc_range),
-        compiled_em=config["compile"]["bellman_em"],
-        # The PPO recipe's dual_signal is SafePPOLoss's own (states, initial, episode_cost).
-        **(
-            {key: loss.get(key) for key in ("dual_signal", "normalize_actor", "actor_risk")}
-            | {key: loss[key] for key in ("dual_window", "dual_warmup_frames") if key in loss}
-            if config["algorithm"] in ALGORITHMS
-            else {}
-        ),
+        **{
+            field.name: loss[field.name]
+            for field in dataclasses.fields(ConstraintOptions)
+            if field.name in loss and field.name not in (*elsewhere, *not_options)
+        },
+        **elsewhere,
     )
     algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
     return Settings(config, algorithm, info, task.cost_limit, task.horizon, task.threshold, hidden, options)
