@@ -8,6 +8,7 @@ state-action pairs, each component drawn with SCVaR and d marked (Fig. 10 / 11).
 from __future__ import annotations
 
 import functools
+import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -96,24 +97,25 @@ def _with_seeds(label: str, configs) -> str:
 
 
 def _readable_log_axis(axis, linear_up_to: float | None = None) -> None:
-    """A log y axis labelled at 1, 2 and 5 of each decade, so that a range within one decade still shows numbers;
-    with ``linear_up_to`` a symlog axis, linear from 0 to that value (labelled at its quarters) and logarithmic
-    above."""
+    """A log y axis labelled at 1, 2 and 5 of each decade (at each decade beyond 3 of them), so that a range within
+    one decade still shows numbers;
+    with ``linear_up_to`` a symlog axis from 0, linear up to that value (labelled at 0, its half and itself) and
+    logarithmic above."""
     from matplotlib import ticker
 
     if linear_up_to is None:
         axis.set_yscale("log")
-        axis.yaxis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
-    else:
-        axis.set_yscale("symlog", linthresh=linear_up_to, linscale=2.0)
         low, high = axis.get_ylim()
-        top = max(high, 1.5 * linear_up_to)
-        axis.set_ylim(min(low, 0.0), top)
-        linear = [linear_up_to * quarter / 4 for quarter in range(5)]
+        wide = math.log10(high / low) > 3  # beyond 3 decades, 1, 2 and 5 of each would crowd the axis
+        axis.yaxis.set_major_locator(ticker.LogLocator(base=10, subs=(1.0,) if wide else (1.0, 2.0, 5.0)))
+    else:
+        axis.set_yscale("symlog", linthresh=linear_up_to, linscale=1.0)
+        top = max(axis.get_ylim()[1], 1.5 * linear_up_to)
+        axis.set_ylim(0.0, top)  # costs and risks are never negative
         decades = [factor * 10.0**power for power in range(-3, 9) for factor in (1, 2, 5)]
-        decades = [value for value in decades if value >= 1.5 * linear_up_to]
-        axis.yaxis.set_major_locator(ticker.FixedLocator(linear + [v for v in decades if v <= top]))
-    axis.yaxis.set_major_formatter(ticker.FuncFormatter(lambda value, _: f"{value:.3g}"))
+        ticks = [0.0, linear_up_to / 2, linear_up_to] + [v for v in decades if 1.5 * linear_up_to <= v <= top]
+        axis.yaxis.set_major_locator(ticker.FixedLocator(ticks))
+    axis.yaxis.set_major_formatter(ticker.FuncFormatter(lambda value, _: f"{value:.4g}"))
     axis.yaxis.set_minor_locator(ticker.NullLocator())
 
 
@@ -338,9 +340,11 @@ def main(argv=None) -> list[Path]:
                 "train with logger.backend=csv (the default), or read a TensorBoard run in TensorBoard"
             )
     args.out.mkdir(parents=True, exist_ok=True)
-    replaced = sorted(path.name for path in args.out.glob("*.png"))
+    names = ["curves.png", "training_cost_phases.png", "dual.png"]
+    names += [f"cost_distributions_{run_dir.name}.png" for run_dir in args.run_dirs]
+    replaced = [name for name in names if (args.out / name).is_file()]
     if replaced:
-        print(f"{args.out}: figures of the same names are replaced (it holds {', '.join(replaced)})")
+        print(f"{args.out}: replacing {', '.join(replaced)}")
     paths = [plot_curves(args.run_dirs, args.out), plot_training_cost_phases(args.run_dirs, args.out)]
     paths += [p for p in [plot_dual(args.run_dirs, args.out)] if p]
     paths += [p for p in (plot_cost_distributions(run_dir, args.out, args.pairs) for run_dir in args.run_dirs) if p]

@@ -93,7 +93,7 @@ def resolve_settings(config: Mapping) -> Settings:
     elsewhere = {
         "hidden": hidden,
         "loc_range": tuple(loss.get("loc_range") or task.loc_range),
-        "compiled_em": config["compile"]["bellman_em"],
+        "compiled_em": config["compile"].get("bellman_em"),  # absent from runs stored before the option
     }
     not_options = () if config["algorithm"] in ALGORITHMS else ("dual_signal",)
     options = ConstraintOptions(
