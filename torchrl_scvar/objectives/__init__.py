@@ -1,5 +1,6 @@
 """TorchRL loss modules: the risk constraint, safe SAC and PPO, any TorchRL loss constrained, and the presets."""
 
+from torchrl_scvar.objectives.build import make_constraint, make_risk, make_safe_ppo_loss, make_safe_sac_loss
 from torchrl_scvar.objectives.constrained import ConstrainedLoss, constrained
 from torchrl_scvar.objectives.constraint import DUALS, CostConstraint, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import (
@@ -17,18 +18,8 @@ from torchrl_scvar.objectives.lagrange import (
     MeasuredMultiplier,
     StatewiseLagrange,
 )
-from torchrl_scvar.objectives.presets import (
-    ALGORITHMS,
-    PPO_ALGORITHMS,
-    Algorithm,
-    ConstraintOptions,
-    TaskConstraint,
-    make_constraint,
-    make_risk,
-    make_safe_ppo_loss,
-    make_safe_sac_loss,
-    task_constraint,
-)
+from torchrl_scvar.objectives.options import ConstraintOptions, TaskConstraint, task_constraint
+from torchrl_scvar.objectives.presets import ALGORITHMS, PPO_ALGORITHMS, Algorithm
 from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 
