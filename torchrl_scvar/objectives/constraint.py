@@ -186,7 +186,7 @@ class CostConstraint(nn.Module):
         kappa: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """What to log, from the batch's mixture and risk: mean risk, kappa, and for GMM critics the mean weights,
-        the histogram of the component with the largest CVaR (SCVaR's arg-max), the mean number of dead components
+        the share of pairs whose largest CVaR is each component's (SCVaR's arg-max), the mean number of dead components
         (weight below :data:`DEAD_WEIGHT`) per state-action pair, the largest CVaR among them (0 if none) and the
         fraction of pairs whose SCVaR arg-max is a dead component. ``kappa``: the dual weight used (kappa(s) of the
         batch's states for ``dual="statewise"``: its mean, its largest, and the share of states at the cap, whose
