@@ -84,8 +84,10 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     shutil.rmtree(tmp_path / "runs")  # the report reads the committed results alone
     paper_runs.main(["report", *paths])
     text = (tmp_path / "docs" / "results.md").read_text()
-    assert "| gmm_ssac | 1 | current |" in text and "| sac_lag | 1 | current |" in text
-    assert "| gmm_ssac | 1 | current |" in (tmp_path / "README.md").read_text()  # the README's table is the report's
+    assert "| gmm_ssac | critic | 1 | current |" in text and "| sac_lag | critic | 1 | current |" in text
+    assert (
+        "| gmm_ssac | critic | 1 | current |" in (tmp_path / "README.md").read_text()
+    )  # the README's table is the report's
     assert (tmp_path / "docs" / "images" / "results_return_cost.png").is_file()
     summary = json.loads((tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k" / "summary.json").read_text())
     assert summary["protocol"] == "current" and 0 <= summary["fall_rate"] <= 1 and summary["eval_seconds"] > 0
@@ -100,7 +102,7 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     from torchrl_scvar.training.plot import read_scalar
 
     _, costs = read_scalar(tmp_path / "results" / "RiskToy-gmm_ssac-s0-0k", "eval/episode_cost")
-    row = next(line for line in text.splitlines() if line.startswith("| gmm_ssac | 1 |"))
+    row = next(line for line in text.splitlines() if line.startswith("| gmm_ssac | critic | 1 |"))
     assert len(costs) >= 2 and f"| {100 * (costs > ENVS['RiskToy'].cost_limit).mean():.0f}% |" in row
 
 
