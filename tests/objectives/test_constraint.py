@@ -10,7 +10,7 @@ from torchrl.modules import MLP
 from torchrl.objectives import SoftUpdate, TD3Loss
 
 from torchrl_scvar.modules import make_qvalue
-from torchrl_scvar.objectives import ConstraintOptions, constrained, make_constraint
+from torchrl_scvar.objectives import ConstrainedLoss, ConstraintOptions, constrained, make_constraint
 
 SPEC = Bounded(-torch.ones(1), torch.ones(1), (1,))
 THRESHOLD = 0.25
@@ -86,7 +86,8 @@ def train(loss, actor, updates=600):
         with torch.no_grad():
             actions.append(actor(TensorDict({"observation": torch.zeros(1, 1)}, [1]))["action"].item())
     late = actions[2 * updates // 3 :]
-    return sum(late) / len(late), out.update(loss.diagnostics(batch))
+    diagnostics = loss.diagnostics(batch) if isinstance(loss, ConstrainedLoss) else {}  # plain TD3 has none
+    return sum(late) / len(late), out.update(diagnostics)
 
 
 @pytest.mark.slow

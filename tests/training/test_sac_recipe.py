@@ -222,7 +222,8 @@ def test_ctrl_c_writes_a_checkpoint(tmp_path, kind):
     )
     logs = run_dir / "logs" / "train" / "scalars" / "train" / "updates.csv"
     deadline = time.time() + 120
-    while time.time() < deadline and not (logs.is_file() and len(logs.read_text().splitlines()) >= 3):
+    # Three logged batches (after the header line): the run is past its warm-up and has taken updates.
+    while time.time() < deadline and not (logs.is_file() and len(logs.read_text().splitlines()) >= 4):
         time.sleep(0.05)
     # A terminal's Ctrl-C reaches the whole process group, collector workers included.
     os.killpg(process.pid, signal.SIGINT)
