@@ -356,7 +356,8 @@ def test_steered_risk_has_the_value_of_one_measure_and_the_gradient_of_the_other
     loc, scale, weight = _crash_landscape(action)
     steered = SteeredRisk(SCVaR(0.1), MixtureCVaR(0.1))
     value = steered(loc, scale, weight)
-    torch.testing.assert_close(value, scvar(loc, scale, weight, 0.1), rtol=0, atol=0)
+    # direction + (value - direction) rounds to value within one float64 ulp of the operands.
+    torch.testing.assert_close(value, scvar(loc, scale, weight, 0.1))
     (slope,) = torch.autograd.grad(value.sum(), action)
     (scvar_slope,) = torch.autograd.grad(scvar(*_crash_landscape(action), 0.1).sum(), action)
     (mixture_slope,) = torch.autograd.grad(mixture_cvar(*_crash_landscape(action), 0.1).sum(), action)
