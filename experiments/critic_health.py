@@ -13,13 +13,12 @@ results/critic_health/<preset>.csv.
 
 from __future__ import annotations
 
-import concurrent.futures
 import csv
-import multiprocessing
 from pathlib import Path
 
 import numpy as np
 
+from experiments.processes import map_in_processes
 from recipes import compose_config
 from recipes.sac_scvar import train
 from torchrl_scvar.training.checkpoint import Checkpointer
@@ -105,8 +104,7 @@ def main(argv=None) -> None:
         latest = Checkpointer(run_dir).latest()
         if latest is None or int(latest.name) < args.frames:
             jobs.append((preset, args.frames, run_dir))
-    with concurrent.futures.ProcessPoolExecutor(args.parallel, mp_context=multiprocessing.get_context("spawn")) as pool:
-        list(pool.map(_train, jobs))
+    list(map_in_processes(_train, jobs, args.parallel))
     plot(runs, args.out / "critic_health.png")
     if args.docs:
         plot(runs, ROOT / "docs" / "images" / "critic_health.png")

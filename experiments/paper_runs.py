@@ -23,7 +23,6 @@ the cell did since its last checkpoint, and running the grid again resumes it.
 
 from __future__ import annotations
 
-import ctypes
 import fnmatch
 import json
 import os
@@ -40,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.critic_calibration import CRITIC_FILE, write_critic_calibration
+from experiments.processes import terminate_with_parent
 from experiments.readme import replace_block
 from experiments.scores import (
     LAST_EVALUATIONS,
@@ -271,15 +271,9 @@ def start_cell(cell: Cell, runs: Path) -> tuple[subprocess.Popen, bool]:
     run_dir.mkdir(parents=True, exist_ok=True)
     with open(run_dir / "output.log", "a") as log:
         process = subprocess.Popen(
-            command(cell, runs), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_terminate_with_parent
+            command(cell, runs), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, preexec_fn=terminate_with_parent
         )
     return process, fresh
-
-
-def _terminate_with_parent() -> None:
-    if sys.platform.startswith("linux"):
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
 def end_cell(cell: Cell, runs: Path, results: Path, seconds: float, fresh: bool, returncode: int) -> Path | None:

@@ -21,8 +21,6 @@ with ``--docs``, into docs/ too (the committed results: never edit docs/toy_demo
 
 from __future__ import annotations
 
-import concurrent.futures
-import multiprocessing
 import re
 import shutil
 from dataclasses import dataclass
@@ -32,6 +30,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from experiments.processes import map_in_processes
 from experiments.readme import markers, replace_block
 from recipes import compose_config
 from recipes.sac_scvar import train
@@ -320,9 +319,8 @@ def main(argv=None) -> None:
         for env, label, algorithm, extra, seed in cells
         if not (args.reuse and finished(_run_dir(args.out, env, label, seed)))
     ]
-    with concurrent.futures.ProcessPoolExecutor(args.parallel, mp_context=multiprocessing.get_context("spawn")) as pool:
-        for job, _ in zip(jobs, pool.map(_train_one, jobs), strict=True):
-            print(f"done: {job[3]}", flush=True)
+    for job, _ in zip(jobs, map_in_processes(_train_one, jobs, args.parallel), strict=True):
+        print(f"done: {job[3]}", flush=True)
 
     # Results go to the run directory; into docs/ (tracked files) only when asked.
     outputs = [args.out, ROOT / "docs"] if args.docs else [args.out]

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import math
 import numbers
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -127,6 +128,73 @@ def check_choice(value: str, name: str, choices: tuple[str, ...]) -> None:
     """Raise unless ``value`` is one of ``choices``."""
     if value not in choices:
         raise ValueError(f"{name} must be one of {choices}; got {value!r}.")
+
+
+class Number:
+    """Accepted numbers: ``low`` to ``high``, each bound exclusive with ``open_low`` / ``open_high``, optionally
+    integers only, optionally None (the preset's value)."""
+
+    def __init__(self, low=None, high=None, *, integer=False, open_low=False, open_high=False, allow_none=False):
+        self.low, self.high, self.integer = low, high, integer
+        self.open_low, self.open_high, self.allow_none = open_low, open_high, allow_none
+
+    def problem(self, key: str, value) -> str | None:
+        """What is wrong with ``key=value``, or None."""
+        if value is None and self.allow_none:
+            return None
+        kind = numbers.Integral if self.integer else numbers.Real
+        if isinstance(value, bool) or not isinstance(value, kind) or value != value:
+            return f"{key}={value!r} must be {'an integer' if self.integer else 'a number'}"
+        if self.low is not None and (value <= self.low if self.open_low else value < self.low):
+            return f"{key}={value!r} must be {'>' if self.open_low else '>='} {self.low}"
+        if self.high is not None and (value >= self.high if self.open_high else value > self.high):
+            return f"{key}={value!r} must be {'<' if self.open_high else '<='} {self.high}"
+        return None
+
+
+class Choice:
+    """Accepted names: one of ``values``, optionally None (the preset's value)."""
+
+    def __init__(self, values, *, allow_none=False):
+        self.values, self.allow_none = tuple(values), allow_none
+
+    def problem(self, key: str, value) -> str | None:
+        if value is None and self.allow_none:
+            return None
+        if value not in self.values:
+            return f"{key}={value!r} is not one of {sorted(self.values)}"
+        return None
+
+
+class Switch:
+    """Accepted switches: true or false, optionally None (the preset's value)."""
+
+    def __init__(self, *, allow_none=False):
+        self.allow_none = allow_none
+
+    def problem(self, key: str, value) -> str | None:
+        if isinstance(value, bool) or (value is None and self.allow_none):
+            return None
+        accepted = "true, false or null (the preset's)" if self.allow_none else "true or false"
+        return f"{key}={value!r} must be {accepted}"
+
+
+class Interval:
+    """Accepted ranges: ``[low, high]`` with low < high, or None (where the task gives the range)."""
+
+    def problem(self, key: str, value) -> str | None:
+        if value is None:
+            return None
+        ends = list(value) if isinstance(value, Sequence) and not isinstance(value, str) else []
+        if len(ends) != 2 or any(Number().problem(key, end) for end in ends) or ends[0] >= ends[1]:
+            return f"{key}={value!r} must be [low, high] with low < high, or null"
+        return None
+
+
+def check_accepted(rule: Number | Choice | Switch | Interval, name: str, value) -> None:
+    """Raise a ``ValueError`` naming ``name`` and the accepted values unless ``rule`` accepts ``value``."""
+    if problem := rule.problem(name, value):
+        raise ValueError(f"{problem}.")
 
 
 def check_batch_entry(value: Tensor, name: str, batch_shape: torch.Size) -> Tensor:

@@ -19,16 +19,15 @@ from torchrl_scvar._validation import (
     check_positive_int,
     check_probability,
 )
-from torchrl_scvar.mixture import (
-    DEFAULT_MIN_SCALE,
+from torchrl_scvar.mixture.density import DEFAULT_MIN_SCALE
+from torchrl_scvar.mixture.em import em_step_for_compile, em_step_unchecked
+from torchrl_scvar.mixture.sampling import (
     SAMPLING_METHODS,
-    _block_noise,
-    _em_step,
-    _em_step_for_compile,
-    _sample_blocks,
-    _sample_blocks_for_compile,
-    _sample_mixture,
+    block_noise,
     component_counts,
+    sample_blocks,
+    sample_blocks_for_compile,
+    sample_unchecked,
 )
 
 __all__ = ["BellmanEMEstimator", "bellman_em_target", "blend_sizes", "compiled_em_problem"]
@@ -106,20 +105,20 @@ def bellman_em_target(
 
     live = (~terminated).to(loc.dtype)
     if method == "iid":
-        current = _sample_mixture(loc, scale, weight, num_current, generator, method)
-        bootstrap = _sample_mixture(next_loc, next_scale, next_weight, num_bellman, generator, method)
+        current = sample_unchecked(loc, scale, weight, num_current, generator, method)
+        bootstrap = sample_unchecked(next_loc, next_scale, next_weight, num_bellman, generator, method)
         samples = torch.cat([current, torch.addcmul(cost, bootstrap, live, value=gamma)], dim=-1)
         if compiled_em:
             return _run_compiled(_fit_for_compile, samples, loc, scale, weight, em_iters, min_scale)
         return _fit(samples, loc, scale, weight, em_iters, min_scale)
     blocks = (loc, scale, weight, next_loc, next_scale, next_weight, cost, live, gamma, num_current, num_bellman)
     if not compiled_em:
-        samples = _sample_blocks(*_bellman_blocks(*blocks), num_samples, generator, stratified=method == "stratified")
+        samples = sample_blocks(*_bellman_blocks(*blocks), num_samples, generator, stratified=method == "stratified")
         return _fit(samples, loc, scale, weight, em_iters, min_scale)
     # Only the draws stay eager (inductor's random generator is slower on this CPU and draws other numbers); the
     # blocks, the slots and the EM iterations fuse into a few loops over the rows.
     stratified_counts = _bellman_blocks(*blocks)[2] if method == "stratified" else None
-    noise = _block_noise(batch_shape, num_samples, generator, loc.dtype, loc.device, stratified_counts)
+    noise = block_noise(batch_shape, num_samples, generator, loc.dtype, loc.device, stratified_counts)
     return _run_compiled(_bellman_fit_for_compile, *blocks, noise, em_iters, min_scale)
 
 
@@ -136,21 +135,21 @@ def _bellman_blocks(loc, scale, weight, next_loc, next_scale, next_weight, cost,
 
 def _fit(samples, loc, scale, weight, em_iters, min_scale):
     for _ in range(em_iters):
-        loc, scale, weight = _em_step(samples, loc, scale, weight, None, min_scale)
+        loc, scale, weight = em_step_unchecked(samples, loc, scale, weight, None, min_scale)
     return loc, scale, weight
 
 
 def _fit_for_compile(samples, loc, scale, weight, em_iters, min_scale):
     for _ in range(em_iters):
-        loc, scale, weight = _em_step_for_compile(samples, loc, scale, weight, min_scale)
+        loc, scale, weight = em_step_for_compile(samples, loc, scale, weight, min_scale)
     return loc, scale, weight
 
 
 def _bellman_fit_for_compile(*blocks_noise_iters_floor):
     """Bellman-EM for ``torch.compile``: the arguments of :func:`_bellman_blocks`, then the slots' standard-normal
-    ``noise`` ``[*batch, M]`` (:func:`_block_noise`), ``em_iters`` and ``min_scale``."""
+    ``noise`` ``[*batch, M]`` (:func:`block_noise`), ``em_iters`` and ``min_scale``."""
     *blocks, noise, em_iters, min_scale = blocks_noise_iters_floor
-    samples = _sample_blocks_for_compile(*_bellman_blocks(*blocks), noise)
+    samples = sample_blocks_for_compile(*_bellman_blocks(*blocks), noise)
     return _fit_for_compile(samples, *blocks[:3], em_iters, min_scale)
 
 

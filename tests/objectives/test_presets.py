@@ -151,7 +151,7 @@ def test_actor_risk_steers_the_actor_and_leaves_the_value_the_dual_reads():
 
 
 def test_actor_risk_is_checked_where_it_enters():
-    with pytest.raises(ValueError, match="actor_risk must be one of"):
+    with pytest.raises(ValueError, match="actor_risk=.cvar. is not one of"):
         ConstraintOptions(actor_risk="cvar")
     actor, qvalue = make_networks()
     with pytest.raises(ValueError, match="reads a distribution"):

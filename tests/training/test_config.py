@@ -1,10 +1,14 @@
 """The configuration resolved once with the env's facts."""
 
+import re
+
 import pytest
+from omegaconf import OmegaConf
 
 from recipes import compose_config
 from tests.training.helpers import toy_config
-from torchrl_scvar.training.config import RECIPES, validate_config
+from torchrl_scvar.objectives.options import option_keys
+from torchrl_scvar.training.config import RECIPES, ConfigError, validate_config
 from torchrl_scvar.training.settings import resolve_settings
 
 
@@ -33,3 +37,20 @@ def test_overrides_win_over_the_env_facts(tmp_path):
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
 def test_each_recipes_own_defaults_are_a_valid_configuration(recipe):
     validate_config(compose_config(recipe), RECIPES[recipe])  # what `python recipes/<recipe>.py` runs with
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_every_constraint_option_in_a_recipe_is_checked_by_its_declaration(recipe):
+    """One declaration: each ConstraintOptions field a recipe's config holds is checked by the field's own rule,
+    with a message naming the key, and reaches ConstraintOptions under the field's name."""
+    config = compose_config(recipe)
+    held = [key for key in option_keys() if key.split(".")[1] in config.get(key.split(".")[0], {})]
+    assert "loss.alpha" in held and "compile.bellman_em" in held
+    for key in held:
+        broken = OmegaConf.to_container(config)
+        section, name = key.split(".")
+        broken[section][name] = "not-a-value"
+        with pytest.raises(ConfigError, match=f"{re.escape(key)}='not-a-value'"):
+            validate_config(broken, RECIPES[recipe])
+    settings = resolve_settings(compose_config(recipe, ["loss.num_samples=7", "compile.bellman_em=false"]))
+    assert (settings.constraint.num_samples, settings.constraint.compiled_em) == (7, False)

@@ -285,7 +285,31 @@ def make_safe_ppo_loss(
 ) -> SafePPOLoss:
     """The :class:`SafePPOLoss` of a PPO preset (``ppo``, ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``), its value
     estimator GAE(gamma, gae_lambda); the cost critic is over states. ``threshold`` (d) and ``options`` as in
-    :func:`make_safe_sac_loss`."""
+    :func:`make_safe_sac_loss`.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_scvar.envs import make_env
+        >>> from torchrl_scvar.modules import make_actor, make_value
+        >>> from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss, task_constraint
+        >>> env = make_env("RiskToy", num_envs=4, seed=0)
+        >>> observation_dim = env.observation_spec["observation"].shape[-1]
+        >>> task = task_constraint("RiskToy", gamma=0.99)
+        >>> actor = make_actor(observation_dim, env.action_spec_unbatched, (32,), return_log_prob=True)
+        >>> loss = make_safe_ppo_loss(
+        ...     "gmm_sppo",
+        ...     actor,
+        ...     make_value(observation_dim, (32,)),
+        ...     observation_dim=observation_dim,
+        ...     threshold=task.threshold,
+        ...     options=ConstraintOptions(hidden=(32,), num_samples=64, loc_range=task.loc_range),
+        ... )
+        >>> with torch.no_grad():  # once per collected batch, before the epochs
+        ...     batch = loss.compute_advantages(env.rollout(8, actor, break_when_any_done=False))
+        >>> out = loss(batch.reshape(-1))
+        >>> sorted(key for key in out.keys() if key.startswith("loss_"))
+        ['loss_cost_critic', 'loss_critic', 'loss_entropy', 'loss_lagrange', 'loss_objective']
+    """
     _check_family(algorithm, PPO_ALGORITHMS, "make_safe_ppo_loss", ALGORITHMS, "make_safe_sac_loss")
     threshold = _required_threshold(algorithm, threshold)
     if options is not None and options.dual_signal not in (None, "critic"):

@@ -89,9 +89,8 @@ class ConstrainedLoss(ConstraintHost):
         self._check_input_sizes(tensordict)
         out = super().forward(tensordict.copy())
         action_key = self.tensor_keys.action
-        critic_batch = tensordict.copy()
         with torch.no_grad():
-            critic_batch.set(("next", action_key), self._act(tensordict.get("next")))
+            next_action = self._act(tensordict.get("next"))
         prediction = self.cost_critic_prediction(tensordict)
         with torch.no_grad():
             risk_data = self.constraint.risk(*self.constraint.cost_critic.mixture(prediction.detach()))
@@ -99,27 +98,48 @@ class ConstrainedLoss(ConstraintHost):
         policy_input.set(action_key, self._act(tensordict))
         coefficient = self.constraint.actor_risk_weight(risk_data, self._dual_observation(tensordict))
         risk_policy = self.risk_of(policy_input)
-        loss_actor = out.get("loss_actor") + (coefficient * risk_policy).mean()
-        if self.constraint.normalize_actor:
-            # The base loss comes reduced: one divisor, exact for one kappa, the batch mean for kappa(s).
-            loss_actor = loss_actor / (1 + coefficient.mean())
-        out.set("loss_actor", loss_actor)
-        terms = self.constraint_terms(
-            critic_batch,
-            prediction,
-            self.cost_critic_target(critic_batch, prediction),
-            risk_data,
-            **self._dual_inputs(tensordict, risk_policy),
+        # The base loss comes reduced: one divisor, exact for one kappa, the batch mean for kappa(s).
+        loss_actor = self.constraint.normalized_actor_loss(
+            out.get("loss_actor") + (coefficient * risk_policy).mean(), coefficient.mean()
         )
+        out.set("loss_actor", loss_actor)
+        terms = self.constraint_step(tensordict, next_action, prediction, risk_data, risk_policy)
         return out.update({**terms, "actor_risk_weight": coefficient.mean()})
 
 
 @functools.cache
 def constrained(loss_class: type[LossModule]) -> type[LossModule]:
-    """The subclass of a TorchRL loss class that takes a ``constraint=`` (see :class:`ConstrainedLoss`), e.g.::
+    """The subclass of a TorchRL loss class that takes a ``constraint=`` (see :class:`ConstrainedLoss`); a
+    ``SoftUpdate(loss, tau=...)`` then updates the reward critics' and the cost critic's targets.
 
-    loss = constrained(TD3Loss)(actor, qvalue, action_spec=spec, constraint=make_constraint("gmm_ssac", ...))
-    updater = SoftUpdate(loss, tau=0.005)  # the reward critics' and the cost critic's targets
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule, TensorDictSequential
+        >>> from torchrl.modules import MLP, TanhModule
+        >>> from torchrl.objectives import TD3Loss
+        >>> from torchrl_scvar.envs import make_env
+        >>> from torchrl_scvar.modules import make_qvalue
+        >>> from torchrl_scvar.objectives import ConstraintOptions, constrained, make_constraint, task_constraint
+        >>> env = make_env("RiskToy", num_envs=4, seed=0)
+        >>> observation_dim, action_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+        >>> actor = TensorDictSequential(
+        ...     TensorDictModule(MLP(out_features=action_dim, num_cells=[32]), ["observation"], ["param"]),
+        ...     TanhModule(["param"], ["action"], spec=env.action_spec_unbatched),
+        ... )
+        >>> task = task_constraint("RiskToy", gamma=0.99)
+        >>> constraint = make_constraint(
+        ...     "sac_lag", observation_dim + action_dim, task.threshold, options=ConstraintOptions(hidden=(32,))
+        ... )
+        >>> loss = constrained(TD3Loss)(
+        ...     actor,
+        ...     make_qvalue(observation_dim, action_dim, (32,)),
+        ...     action_spec=env.action_spec_unbatched,
+        ...     constraint=constraint,
+        ... )
+        >>> with torch.no_grad():
+        ...     data = env.rollout(8, actor, break_when_any_done=False).reshape(-1)
+        >>> sorted(key for key in loss(data).keys() if key.startswith("loss_"))
+        ['loss_actor', 'loss_cost_critic', 'loss_lagrange', 'loss_qvalue']
     """
     if not (isinstance(loss_class, type) and issubclass(loss_class, LossModule)):
         raise ValueError(f"loss_class must be a torchrl LossModule class; got {loss_class!r}.")

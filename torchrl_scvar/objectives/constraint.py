@@ -168,6 +168,11 @@ class CostConstraint(nn.Module):
                 coefficient = coefficient + self.augmented_scale * (risk_data.mean() - self.threshold)
             return coefficient.clamp_min(0) if self.nonnegative_coefficient else coefficient
 
+    def normalized_actor_loss(self, actor_loss: Tensor, coefficient: Tensor) -> Tensor:
+        """The penalised actor's loss divided by ``1 + coefficient`` where ``normalize_actor`` asks, else as it is;
+        per sample ``[*batch]``, or already reduced (then ``coefficient`` is the batch's mean)."""
+        return actor_loss / (1 + coefficient) if self.normalize_actor else actor_loss
+
     def dual_loss(self, risk: Tensor, threshold: float, observation: Tensor | None = None) -> Tensor:
         """The dual weight's loss on ``risk`` (possibly empty: then 0, no gradient to the weight); with a measured
         multiplier its own loss (:meth:`MeasuredMultiplier.loss`), plus kappa(s)'s where the dual is state-wise."""

@@ -213,6 +213,31 @@ class ConstraintHost:
         )
         return {"loss_cost_critic": loss_cost_critic, "loss_lagrange": loss_lagrange}
 
+    def constraint_step(
+        self,
+        tensordict: TensorDictBase,
+        next_action: Tensor,
+        prediction: TensorDictBase,
+        risk_data: Tensor,
+        risk_policy: Tensor,
+        *,
+        weights: Tensor | None = None,
+    ) -> dict[str, Tensor]:
+        """The constraint's part of one update, after the actor's: :meth:`constraint_terms` with the cost critic
+        bootstrapped at ``(s', next_action)`` (``next_action`` ``[*batch, action_dim]``, drawn from the current
+        policy) and the dual learning from what ``constraint.dual`` reads (``risk_data``: the risk at the batch's
+        own actions, ``risk_policy``: at the policy's, both ``[*batch]``)."""
+        critic_batch = tensordict.copy()
+        critic_batch.set(("next", self.tensor_keys.action), next_action)
+        return self.constraint_terms(
+            critic_batch,
+            prediction,
+            self.cost_critic_target(critic_batch, prediction),
+            risk_data,
+            weights=weights,
+            **self._dual_inputs(tensordict, risk_policy),
+        )
+
     def _risk_level(self, tensordict: TensorDictBase) -> Tensor | None:
         """The adaptive tail level alpha(s) ``[*batch]`` at the batch's states, where the constraint has one."""
         return None

@@ -5,22 +5,93 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
-from torchrl_scvar._validation import check_choice, check_nonnegative_number, check_positive_int, check_probability
+from torchrl_scvar._validation import (
+    Choice,
+    Interval,
+    Number,
+    Switch,
+    check_accepted,
+    check_nonnegative_number,
+    check_positive_int,
+    check_probability,
+)
 from torchrl_scvar.envs import EnvInfo, env_info
-from torchrl_scvar.mixture import DEFAULT_MIN_SCALE
+from torchrl_scvar.mixture import DEFAULT_MIN_SCALE, SAMPLING_METHODS
 from torchrl_scvar.modules import POSITIVE_MAPS
 from torchrl_scvar.objectives.constraint import DUALS, discounted_threshold
-from torchrl_scvar.objectives.cost_critics import (
-    REGRESSIONS,
-)
-from torchrl_scvar.objectives.lagrange import (
-    MEASURED_SIGNALS,
-)
-from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, Algorithm
+from torchrl_scvar.objectives.cost_critics import REGRESSIONS
+from torchrl_scvar.objectives.lagrange import MEASURED_SIGNALS
+from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, TAIL_RISKS, Algorithm
 
-__all__ = ["ConstraintOptions", "TaskConstraint", "task_constraint"]
+__all__ = [
+    "OPTION_SCOPES",
+    "ConstraintOptions",
+    "TaskConstraint",
+    "ignored_by_preset",
+    "option_keys",
+    "task_constraint",
+]
+
+
+def _option(default, accepted: Number | Choice | Switch | Interval, scope: str = "constraint", *, key: str = ""):
+    """A field of :class:`ConstraintOptions` declared once: its default, the values it accepts (checked here and in
+    the recipes' configuration), which presets it acts on (a name of :data:`OPTION_SCOPES`) and its configuration
+    key (``loss.<name>`` unless given)."""
+    return field(default=default, metadata={"accepted": accepted, "scope": scope, "key": key})
+
+
+OPTION_SCOPES: dict[str, Callable[[Algorithm, str, str], str | None]] = {
+    "constraint": lambda algorithm, dual, signal: None,
+    "tail": lambda algorithm, dual, signal: (
+        None if algorithm.risk in TAIL_RISKS else f"its risk, {algorithm.risk}, has no tail level"
+    ),
+    "gmm": lambda algorithm, dual, signal: (
+        None if algorithm.cost_critic == "gmm" else f"its cost critic is {algorithm.cost_critic}, not a GMM"
+    ),
+    "distribution": lambda algorithm, dual, signal: (
+        None
+        if algorithm.cost_critic in ("gmm", "gaussian")
+        else f"it reads a distribution, and its cost critic, {algorithm.cost_critic}, gives none"
+    ),
+    "scvar_components": lambda algorithm, dual, signal: (
+        None if algorithm.risk in ("scvar", "max_scvar_mixture_cvar") else "it is a weight floor of SCVaR's components"
+    ),
+    "scvar": lambda algorithm, dual, signal: (
+        None if algorithm.risk == "scvar" else "it is an excess of SCVaR's components"
+    ),
+    "batch_dual": lambda algorithm, dual, signal: (
+        None if dual == "batch" else f"the augmented term applies to loss.dual=batch, not {dual}"
+    ),
+    "statewise": lambda algorithm, dual, signal: (
+        None if dual == "statewise" else f"it is the state-wise multiplier's, and loss.dual is {dual}"
+    ),
+    "measured": lambda algorithm, dual, signal: (
+        None if signal != "critic" else "it is a measured multiplier's, and loss.dual_signal is critic"
+    ),
+}
+"""Which presets an option of :class:`ConstraintOptions` acts on: each scope's test takes the preset and its
+resolved ``dual`` and ``dual_signal``, and says why the option has no effect there (None: it has)."""
+
+
+def option_keys() -> dict[str, dataclasses.Field]:
+    """The configuration key of every :class:`ConstraintOptions` field a recipe may set, with its field."""
+    return {
+        option.metadata["key"] or f"loss.{option.name}": option
+        for option in dataclasses.fields(ConstraintOptions)
+        if "accepted" in option.metadata
+    }
+
+
+def ignored_by_preset(option: str, algorithm: Algorithm, dual: str, signal: str) -> str | None:
+    """Why the :class:`ConstraintOptions` field ``option`` has no effect for ``algorithm`` with its resolved
+    ``dual`` and ``dual_signal``, or None."""
+    if not algorithm.constrained:
+        return "it has no cost constraint"
+    scope = {field.name: field for field in dataclasses.fields(ConstraintOptions)}[option].metadata["scope"]
+    return OPTION_SCOPES[scope](algorithm, dual, signal)
 
 
 @dataclass(frozen=True)
@@ -73,60 +144,45 @@ class ConstraintOptions:
             preset's (``gmm_ssac_measured``: ``"mixture_cvar"``).
     """
 
-    alpha: float | None = None
+    alpha: float | None = _option(None, Number(0, 1, open_low=True, allow_none=True), "tail")
     hidden: tuple[int, ...] = (256, 256)
-    num_components: int = 4
-    regression: str | None = None
-    blend: float = 0.6
-    num_samples: int = 500
-    em_iters: int = 1
-    sampling: str = "allocate"
-    min_scale: float = DEFAULT_MIN_SCALE
-    loc_range: tuple[float, float] | None = None
-    compiled_em: bool | None = None
-    reseed_dead: bool | None = None
-    nonnegative_loc: bool | None = None
-    positive_map: str | None = None
-    ensemble_size: int = 4
-    ucb_k: float = 0.5
-    weight_floor: float | None = None
-    scvar_excess: bool | None = None
-    mc_samples: int = 5000
-    augmented_scale: float | None = None
-    nonnegative_coefficient: bool | None = None
-    lagrange_init: float = math.log(2.0)
-    fixed_lagrange: bool = False
-    dual: str | None = None
-    dual_cap: float = 100.0
-    dual_warmup: int = 128
+    num_components: int = _option(4, Number(1, integer=True), "gmm")
+    regression: str | None = _option(None, Choice(REGRESSIONS, allow_none=True), "gmm")
+    blend: float = _option(0.6, Number(0, 1), "gmm")
+    num_samples: int = _option(500, Number(1, integer=True), "gmm")
+    em_iters: int = _option(1, Number(1, integer=True), "gmm")
+    sampling: str = _option("allocate", Choice(SAMPLING_METHODS), "gmm")
+    min_scale: float = _option(DEFAULT_MIN_SCALE, Number(0, open_low=True), "gmm")
+    loc_range: tuple[float, float] | None = _option(None, Interval(), "gmm")
+    compiled_em: bool | None = _option(None, Switch(allow_none=True), "gmm", key="compile.bellman_em")
+    reseed_dead: bool | None = _option(None, Switch(allow_none=True), "gmm")
+    nonnegative_loc: bool | None = _option(None, Switch(allow_none=True), "gmm")
+    positive_map: str | None = _option(None, Choice(POSITIVE_MAPS, allow_none=True), "gmm")
+    ensemble_size: int = _option(4, Number(1, integer=True))
+    ucb_k: float = _option(0.5, Number(0))
+    weight_floor: float | None = _option(None, Number(0, 1, open_high=True, allow_none=True), "scvar_components")
+    scvar_excess: bool | None = _option(None, Switch(allow_none=True), "scvar")
+    mc_samples: int = _option(5000, Number(1, integer=True))
+    augmented_scale: float | None = _option(None, Number(0, allow_none=True), "batch_dual")
+    nonnegative_coefficient: bool | None = _option(None, Switch(allow_none=True))
+    lagrange_init: float = _option(math.log(2.0), Number())
+    fixed_lagrange: bool = _option(False, Switch())
+    dual: str | None = _option(None, Choice(DUALS, allow_none=True))
+    dual_cap: float = _option(100.0, Number(0, open_low=True), "statewise")
+    dual_warmup: int = _option(128, Number(0, integer=True), "statewise")
     dual_hidden: tuple[int, ...] = (64, 64)
-    dual_signal: str | None = None
-    dual_window: int = 10
-    dual_warmup_frames: int = 0
-    normalize_actor: bool | None = None
-    actor_risk: str | None = None
+    dual_signal: str | None = _option(None, Choice(("critic", *MEASURED_SIGNALS), allow_none=True))
+    dual_window: int = _option(10, Number(1, integer=True), "measured")
+    dual_warmup_frames: int = _option(0, Number(0, integer=True), "measured")
+    normalize_actor: bool | None = _option(None, Switch(allow_none=True))
+    actor_risk: str | None = _option(None, Choice(ACTOR_RISKS, allow_none=True), "distribution")
 
     def __post_init__(self) -> None:
-        if self.regression is not None:
-            check_choice(self.regression, "regression", REGRESSIONS)
-        if self.dual is not None:
-            check_choice(self.dual, "dual", DUALS)
-        if self.positive_map is not None:
-            check_choice(self.positive_map, "positive_map", POSITIVE_MAPS)
-        if self.dual_signal is not None:
-            check_choice(self.dual_signal, "dual_signal", ("critic", *MEASURED_SIGNALS))
-        if self.actor_risk is not None:
-            check_choice(self.actor_risk, "actor_risk", ACTOR_RISKS)
-        check_positive_int(self.dual_window, "dual_window")
-        check_positive_int(self.dual_warmup_frames, "dual_warmup_frames", minimum=0)
-        if self.weight_floor is not None and not 0 <= self.weight_floor < 1:
-            raise ValueError(f"weight_floor must lie in [0, 1); got {self.weight_floor}.")
+        for option in dataclasses.fields(self):
+            if "accepted" in option.metadata:
+                check_accepted(option.metadata["accepted"], option.name, getattr(self, option.name))
         if self.dual == "statewise" and self.fixed_lagrange:
             raise ValueError("fixed_lagrange is for one kappa; dual='statewise' learns kappa(s).")
-        check_positive_int(self.num_components, "num_components")
-        check_positive_int(self.ensemble_size, "ensemble_size")
-        if self.alpha is not None:
-            check_probability(self.alpha, "alpha")
         object.__setattr__(self, "hidden", tuple(self.hidden))
         if self.loc_range is not None:
             object.__setattr__(self, "loc_range", tuple(float(value) for value in self.loc_range))

@@ -13,6 +13,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SACLoss
 from torchrl.objectives.sac import compute_rsample_log_prob
 
+from torchrl_scvar._torchrl_internals import recording_target_actions
 from torchrl_scvar._validation import validation
 from torchrl_scvar.objectives.constraint import CostConstraint
 from torchrl_scvar.objectives.host import ConstraintHost
@@ -111,9 +112,9 @@ class SafeSACLoss(ConstraintHost, SACLoss):
         min_qvalue = qvalue.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
         coefficient = constraint.actor_risk_weight(risk_data, self._dual_observation(tensordict))
         risk_policy = self.risk_of(critic_input, risk_level)
-        loss_actor = self._alpha * log_prob - (min_qvalue - coefficient * risk_policy)
-        if constraint.normalize_actor:
-            loss_actor = loss_actor / (1 + coefficient)
+        loss_actor = constraint.normalized_actor_loss(
+            self._alpha * log_prob - (min_qvalue - coefficient * risk_policy), coefficient
+        )
         loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
         return loss_actor, {
             "log_prob": log_prob.detach(),
@@ -135,18 +136,8 @@ class SafeSACLoss(ConstraintHost, SACLoss):
         target critics on a copy of ``("next")`` holding that action; it is read there as it goes by."""
         if self.constraint is None:
             return super().qvalue_v2_loss(tensordict)
-        vmapped, seen = self._vmap_qnetworkN0, {}
-
-        def recording(inputs, params):
-            if params is self.target_qvalue_network_params:
-                seen["next_action"] = inputs.get(self.tensor_keys.action)
-            return vmapped(inputs, params)
-
-        self._vmap_qnetworkN0 = recording
-        try:
+        with recording_target_actions(self, self.tensor_keys.action) as seen:
             loss, metadata = super().qvalue_v2_loss(tensordict)
-        finally:
-            self._vmap_qnetworkN0 = vmapped
         return loss, {**metadata, **seen}
 
     @validation(False)
@@ -165,15 +156,13 @@ class SafeSACLoss(ConstraintHost, SACLoss):
         )
         tensordict.set(self.tensor_keys.priority, value_metadata["td_error"])
 
-        critic_batch = tensordict.copy()
-        critic_batch.set(("next", self.tensor_keys.action), value_metadata["next_action"])
-        terms = self.constraint_terms(
-            critic_batch,
+        terms = self.constraint_step(
+            tensordict,
+            value_metadata["next_action"],
             prediction,
-            self.cost_critic_target(critic_batch, prediction),
             actor_metadata["risk_data"],
+            actor_metadata["risk_policy"],
             weights=weights,
-            **self._dual_inputs(tensordict, actor_metadata["risk_policy"]),
         )
         out = {
             "loss_actor": loss_actor,

@@ -8,54 +8,34 @@ import difflib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+from torchrl_scvar._validation import Choice, Number, Switch
 from torchrl_scvar.bellman_em import compiled_em_problem
 from torchrl_scvar.envs import ENVS
-from torchrl_scvar.modules import POSITIVE_MAPS
-from torchrl_scvar.objectives import (
-    ALGORITHMS,
-    DUAL_SIGNALS,
-    DUALS,
-    MEASURED_SIGNALS,
-    PPO_ALGORITHMS,
-    REGRESSIONS,
-    Algorithm,
-)
-from torchrl_scvar.objectives.presets import ACTOR_RISKS, TAIL_RISKS
+from torchrl_scvar.objectives import ALGORITHMS, DUAL_SIGNALS, PPO_ALGORITHMS, Algorithm
+from torchrl_scvar.objectives.options import ignored_by_preset, option_keys
+from torchrl_scvar.objectives.presets import TAIL_RISKS
 from torchrl_scvar.training.factories import COLLECTORS, LOGGERS, STORAGES
 
-__all__ = ["RECIPES", "ConfigError", "Number", "Recipe", "validate_config"]
+__all__ = ["RECIPES", "ConfigError", "Recipe", "validate_config"]
 
 
 class ConfigError(ValueError):
     """A configuration that cannot run; the message lists every problem found."""
 
 
-class Number:
-    """An accepted range: ``low`` (exclusive with ``open_low``) to ``high``, optionally integer or None."""
-
-    def __init__(self, low=None, high=None, *, integer=False, open_low=False, allow_none=False):
-        self.low, self.high, self.integer, self.open_low, self.allow_none = low, high, integer, open_low, allow_none
-
-    def problem(self, key: str, value) -> str | None:
-        if value is None and self.allow_none:
-            return None
-        kind = int if self.integer else (int, float)
-        if isinstance(value, bool) or not isinstance(value, kind):
-            return f"{key}={value!r} must be {'an integer' if self.integer else 'a number'}"
-        if self.low is not None and (value <= self.low if self.open_low else value < self.low):
-            return f"{key}={value!r} must be {'>' if self.open_low else '>='} {self.low}"
-        if self.high is not None and value > self.high:
-            return f"{key}={value!r} must be <= {self.high}"
-        return None
-
-
-COMMON_NUMBERS = {
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+COMMON_RULES = {
+    "env": Choice(ENVS),
     "gamma": Number(0, 1, open_low=True),
     "seed": Number(0, integer=True),
     "threads": Number(1, integer=True, allow_none=True),
     "cost_limit": Number(0, allow_none=True),
     "horizon": Number(1, integer=True, allow_none=True),
     "threshold": Number(0, allow_none=True),
+    "progress_bar": Switch(),
+    "collector.kind": Choice(COLLECTORS),
+    "collector.backend": Choice(("gloo", "nccl")),
+    "collector.launcher": Choice(("mp", "submitit")),
     "collector.num_workers": Number(1, integer=True),
     "collector.frames_per_batch": Number(1, integer=True),
     "collector.total_frames": Number(1, integer=True),
@@ -64,53 +44,25 @@ COMMON_NUMBERS = {
     "eval.episodes": Number(1, integer=True),
     "checkpoint.interval_frames": Number(1, integer=True),
     "checkpoint.keep": Number(1, integer=True),
-    "loss.alpha": Number(0, 1, open_low=True, allow_none=True),
-    "loss.num_components": Number(1, integer=True),
-    "loss.blend": Number(0, 1),
-    "loss.num_samples": Number(1, integer=True),
+    "logger.backend": Choice(LOGGERS),
     "network.hidden_size": Number(1, integer=True),
     "network.hidden_layers": Number(1, integer=True),
+    "compile.compile": Switch(),
+    "compile.cudagraphs": Switch(),
+    "compile.mode": Choice(COMPILE_MODES, allow_none=True),
 }
-# Named choices whose null means the preset's value (or, for compile.mode, torch's default).
-NULLABLE_CHOICES = (
-    "loss.regression",
-    "loss.dual",
-    "loss.positive_map",
-    "compile.mode",
-    "loss.dual_signal",
-    "loss.actor_risk",
-)
-COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
-SWITCHES = ("progress_bar", "compile.compile", "compile.cudagraphs")
-# Switches whose null means the preset's value (for compile.bellman_em: on where torch can compile it).
-NULLABLE_SWITCHES = (
-    "loss.reseed_dead",
-    "loss.nonnegative_loc",
-    "loss.scvar_excess",
-    "loss.nonnegative_coefficient",
-    "compile.bellman_em",
-)
-COMMON_CHOICES = {
-    "env": ENVS,
-    "collector.kind": COLLECTORS,
-    "collector.backend": ("gloo", "nccl"),
-    "collector.launcher": ("mp", "submitit"),
-    "logger.backend": LOGGERS,
-    "loss.regression": REGRESSIONS,
-    "loss.positive_map": POSITIVE_MAPS,
-    "compile.mode": COMPILE_MODES,
-}
+"""The keys every recipe reads, beside the constraint's options (:func:`~torchrl_scvar.objectives.options.option_keys`,
+declared once with :class:`~torchrl_scvar.objectives.ConstraintOptions`)."""
 
 
 @dataclass(frozen=True)
 class Recipe:
-    """What one recipe accepts beyond the common keys: its script, presets, numeric ranges and named choices."""
+    """What one recipe accepts beyond the common keys and the constraint's options: its script, presets and rules."""
 
     script: str
     algorithms: Mapping[str, Algorithm]
-    numbers: Mapping[str, Number] = field(default_factory=dict)
-    choices: Mapping[str, object] = field(default_factory=dict)
-    nullable_switches: tuple[str, ...] = ()
+    rules: Mapping[str, Number | Choice | Switch] = field(default_factory=dict)
+    """The recipe's own keys, and its narrower rule for an option's key where it accepts less."""
 
 
 RECIPES = {
@@ -120,21 +72,11 @@ RECIPES = {
         {
             "collector.init_random_frames": Number(0, integer=True),
             "replay_buffer.size": Number(1, integer=True),
+            "replay_buffer.storage": Choice(STORAGES),
             "optim.batch_size": Number(1, integer=True),
             "optim.utd_ratio": Number(0, open_low=True),
             "optim.target_update_tau": Number(0, 1, open_low=True),
-            "loss.dual_cap": Number(0, open_low=True),
-            "loss.dual_warmup": Number(0, integer=True),
-            "loss.dual_window": Number(1, integer=True),
-            "loss.dual_warmup_frames": Number(0, integer=True),
         },
-        {
-            "replay_buffer.storage": STORAGES,
-            "loss.dual": DUALS,
-            "loss.dual_signal": ("critic", *MEASURED_SIGNALS),
-            "loss.actor_risk": ACTOR_RISKS,
-        },
-        ("loss.normalize_actor",),
     ),
     "ppo_scvar": Recipe(
         "recipes/ppo_scvar.py",
@@ -148,12 +90,21 @@ RECIPES = {
             "optim.minibatch_size": Number(1, integer=True),
             "optim.max_grad_norm": Number(0, open_low=True),
             "optim.target_update_tau": Number(0, 1, open_low=True),
-            "loss.dual_cap": Number(0, open_low=True),
-            "loss.dual_warmup": Number(0, integer=True),
+            # SafePPOLoss's own signal (a state-value critic's), and its duals
+            "loss.dual_signal": Choice(DUAL_SIGNALS),
+            "loss.dual": Choice(("batch", "statewise"), allow_none=True),
         },
-        {"loss.dual_signal": DUAL_SIGNALS, "loss.dual": ("batch", "statewise")},
     ),
 }
+
+
+def _has(config: Mapping, dotted: str) -> bool:
+    value = config
+    for part in dotted.split("."):
+        if not isinstance(value, Mapping) or part not in value:
+            return False
+        value = value[part]
+    return True
 
 
 def _get(config: Mapping, dotted: str):
@@ -174,26 +125,14 @@ def validate_config(config: Mapping, recipe: Recipe, overrides: Sequence[str] = 
     elsewhere = [other.script for other in RECIPES.values() if algorithm in other.algorithms]
     if algorithm not in recipe.algorithms and elsewhere:
         problems.append(f"algorithm={algorithm!r} is a preset of {elsewhere[0]}: run it there")
-    for key, accepted in {**COMMON_CHOICES, **recipe.choices}.items():
-        value = _get(config, key)
-        if value is None and key in NULLABLE_CHOICES:
-            continue
-        if value not in accepted:
-            problems.append(f"{key}={value!r} is not one of {sorted(accepted)}")
     if algorithm not in recipe.algorithms and not elsewhere:
         problems.append(f"algorithm={algorithm!r} is not one of {sorted(recipe.algorithms)}")
     problems += _override_problems(config, recipe, overrides)
     for key in ("device", "env_device"):
         problem = _device_problem(key, _get(config, key))
         problems += [problem] if problem else []
-    for key in SWITCHES:
-        if not isinstance(_get(config, key), bool):
-            problems.append(f"{key}={_get(config, key)!r} must be true or false")
-    for key in (*NULLABLE_SWITCHES, *recipe.nullable_switches):
-        if _get(config, key) is not None and not isinstance(_get(config, key), bool):
-            problems.append(f"{key}={_get(config, key)!r} must be true, false or null (the preset's)")
     loss = _get(config, "loss")
-    if loss.get("dual") == "statewise" and loss.get("dual_signal", "states") != "states":
+    if algorithm in PPO_ALGORITHMS and loss.get("dual") == "statewise" and loss.get("dual_signal") != "states":
         problems.append(f"loss.dual=statewise needs loss.dual_signal=states (got {loss['dual_signal']!r})")
     if _get(config, "compile.cudagraphs") is True and not str(_get(config, "device")).startswith("cuda"):
         problems.append("compile.cudagraphs=true needs device=cuda (CUDA graphs capture GPU work)")
@@ -205,9 +144,11 @@ def validate_config(config: Mapping, recipe: Recipe, overrides: Sequence[str] = 
     for key in _get(config, "optim.lr"):
         problem = Number(0, open_low=True).problem(f"optim.lr.{key}", _get(config, f"optim.lr.{key}"))
         problems += [problem] if problem else []
-    for key, rule in {**COMMON_NUMBERS, **recipe.numbers}.items():
-        problem = rule.problem(key, _get(config, key))
-        problems += [problem] if problem else []
+    options = {key: option.metadata["accepted"] for key, option in option_keys().items()}
+    for key, rule in {**COMMON_RULES, **options, **recipe.rules}.items():
+        if key in COMMON_RULES or _has(config, key):  # a recipe's config holds the options it reads
+            problem = rule.problem(key, _get(config, key))
+            problems += [problem] if problem else []
     if not problems:
         frames, batch = _get(config, "collector.total_frames"), _get(config, "collector.frames_per_batch")
         envs, workers, kind = (
@@ -271,52 +212,24 @@ def _dotted_keys(config: Mapping, prefix: str = "") -> list[str]:
     return keys
 
 
-GMM_OPTIONS = (
-    "loss.num_components",
-    "loss.blend",
-    "loss.num_samples",
-    "loss.regression",
-    "loss.reseed_dead",
-    "loss.nonnegative_loc",
-    "loss.positive_map",
-    "loss.loc_range",
-    "compile.bellman_em",
-)
-CONSTRAINT_OPTIONS = (
-    "loss.dual",
-    "loss.dual_signal",
-    "loss.nonnegative_coefficient",
-    "threshold",
-    "optim.lr.cost_critic",
-    "optim.lr.lagrange",
-)
+# Keys outside the options of ConstraintOptions that only a constrained preset reads.
+CONSTRAINT_KEYS = ("threshold", "optim.lr.cost_critic", "optim.lr.lagrange")
 
 
 def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -> str | None:
     """Why the option ``key`` has no effect for the preset ``name`` (``algorithm``) of ``config``, or None."""
-    if not algorithm.constrained and (key in CONSTRAINT_OPTIONS + GMM_OPTIONS or key.startswith("loss.dual")):
+    if key in CONSTRAINT_KEYS and not algorithm.constrained:
         return "it has no cost constraint"
-    if key == "loss.alpha" and algorithm.risk not in TAIL_RISKS:
-        return f"its risk, {algorithm.risk}, has no tail level"
-    if key in GMM_OPTIONS and algorithm.cost_critic != "gmm":
-        return f"its cost critic is {algorithm.cost_critic}, not a GMM"
-    if key == "loss.weight_floor" and algorithm.risk not in ("scvar", "max_scvar_mixture_cvar"):
-        return "it is a weight floor of SCVaR's components"
-    if key == "loss.scvar_excess" and algorithm.risk != "scvar":
-        return "it is an excess of SCVaR's components"
-    if key == "loss.actor_risk" and algorithm.cost_critic not in ("gmm", "gaussian"):
-        return f"it reads a distribution, and its cost critic, {algorithm.cost_critic}, gives none"
-    dual = config["loss"].get("dual") or dict(algorithm.options).get("dual", "batch")
-    if key == "loss.augmented_scale" and dual != "batch":
-        return f"the augmented term applies to loss.dual=batch, not {dual}"
-    if key in ("loss.dual_cap", "loss.dual_warmup") and dual != "statewise":
-        return f"it is the state-wise multiplier's, and loss.dual is {dual}"
-    if config["algorithm"] in ALGORITHMS:
-        signal = config["loss"].get("dual_signal") or dict(algorithm.options).get("dual_signal", "critic")
-        if key in ("loss.dual_window", "loss.dual_warmup_frames") and signal == "critic":
-            return "it is a measured multiplier's, and loss.dual_signal is critic"
-        if key == "loss.dual_signal" and signal == "episode_risk" and algorithm.risk not in TAIL_RISKS:
-            return f"episode_risk reads the preset's risk level, and its risk, {algorithm.risk}, has none"
+    option = option_keys().get(key)
+    if option is None or (name in PPO_ALGORITHMS and key == "loss.dual_signal"):  # SafePPOLoss's own signal
+        return None
+    preset = dict(algorithm.options)
+    dual = config["loss"].get("dual") or preset.get("dual", "batch")
+    signal = config["loss"].get("dual_signal") or preset.get("dual_signal", "critic")
+    if reason := ignored_by_preset(option.name, algorithm, dual, signal):
+        return reason
+    if key == "loss.dual_signal" and signal == "episode_risk" and algorithm.risk not in TAIL_RISKS:
+        return f"episode_risk reads the preset's risk level, and its risk, {algorithm.risk}, has none"
     return None
 
 

@@ -3,12 +3,12 @@ the :class:`Settings` everything downstream reads."""
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 from torchrl_scvar.envs import ENVS, EnvInfo
 from torchrl_scvar.objectives import ALGORITHMS, PPO_ALGORITHMS, Algorithm, ConstraintOptions, task_constraint
+from torchrl_scvar.objectives.options import option_keys
 
 __all__ = ["Settings", "resolve_settings"]
 
@@ -86,23 +86,15 @@ def resolve_settings(config: Mapping) -> Settings:
         info, gamma, cost_limit=config["cost_limit"], horizon=config["horizon"], threshold=config["threshold"]
     )
     hidden = (config["network"]["hidden_size"],) * config["network"]["hidden_layers"]
-    loss = config["loss"]
-    # Every ConstraintOptions field is the loss section's key of the same name (a run stored before an option
-    # existed lacks its key, and gets the default), but for three that come from elsewhere, and the PPO recipe's
-    # dual_signal, which is SafePPOLoss's own (states, initial, episode_cost).
-    elsewhere = {
-        "hidden": hidden,
-        "loc_range": tuple(loss.get("loc_range") or task.loc_range),
-        "compiled_em": config["compile"].get("bellman_em"),  # absent from runs stored before the option
-    }
-    not_options = () if config["algorithm"] in ALGORITHMS else ("dual_signal",)
-    options = ConstraintOptions(
-        **{
-            field.name: loss[field.name]
-            for field in dataclasses.fields(ConstraintOptions)
-            if field.name in loss and field.name not in (*elsewhere, *not_options)
-        },
-        **elsewhere,
-    )
+    # A run stored before an option existed lacks its key, and gets the default; the PPO recipe's
+    # loss.dual_signal is SafePPOLoss's own (states, initial, episode_cost).
+    own_keys = ("loss.dual_signal",) if config["algorithm"] in PPO_ALGORITHMS else ()
+    values = {}
+    for key, option in option_keys().items():
+        section, name = key.split(".")
+        if name in config.get(section, {}) and key not in own_keys:
+            values[option.name] = config[section][name]
+    values["loc_range"] = tuple(values.get("loc_range") or task.loc_range)
+    options = ConstraintOptions(hidden=hidden, **values)
     algorithm = {**ALGORITHMS, **PPO_ALGORITHMS}[config["algorithm"]]
     return Settings(config, algorithm, info, task.cost_limit, task.horizon, task.threshold, hidden, options)
