@@ -24,7 +24,8 @@ __all__ = ["SafeSACLoss"]
 class SafeSACLoss(ConstraintHost, SACLoss):
     """TorchRL's SAC (twin Q, auto-tuned temperature, soft targets) whose actor minimises Eq. 21,
 
-        ``lambda * log pi(a|s) - (min_i Q_i(s, a) - coefficient * Risk(s, a))``,  ``a ~ pi(.|s)`` reparameterised,
+        ``temperature * log pi(a|s) - (min_i Q_i(s, a) - coefficient * Risk(s, a))``,  ``a ~ pi(.|s)``
+        reparameterised (divided by ``1 + coefficient`` with the constraint's ``normalize_actor``),
 
     with the risk and the dual weight of a :class:`CostConstraint` (``coefficient`` is kappa for GMM-SSAC) and a
     cost critic this loss owns, as it owns its Q critics. Without a constraint it is exactly
@@ -41,6 +42,27 @@ class SafeSACLoss(ConstraintHost, SACLoss):
         actor_network, qvalue_network: as for :class:`~torchrl.objectives.SACLoss`.
         constraint: the cost critic kind, risk measure and dual weight; ``None`` for plain SAC.
         **kwargs: :class:`~torchrl.objectives.SACLoss` keyword arguments (version 2 only: no value network).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_scvar.envs import make_env
+        >>> from torchrl_scvar.modules import make_actor, make_qvalue
+        >>> from torchrl_scvar.objectives import ConstraintOptions, SafeSACLoss, make_constraint, task_constraint
+        >>> env = make_env("RiskToy", num_envs=4, seed=0)
+        >>> observation_dim, action_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+        >>> task = task_constraint("RiskToy", gamma=0.99)
+        >>> options = ConstraintOptions(hidden=(32,), alpha=0.1)
+        >>> constraint = make_constraint("wcsac", observation_dim + action_dim, task.threshold, options=options)
+        >>> loss = SafeSACLoss(
+        ...     make_actor(observation_dim, env.action_spec_unbatched, (32,)),
+        ...     make_qvalue(observation_dim, action_dim, (32,)),
+        ...     constraint,
+        ... )
+        >>> loss.set_keys(cost="cost")  # where the per-step cost is, under "next"
+        >>> with torch.no_grad():
+        ...     data = env.rollout(8, break_when_any_done=False).reshape(-1)
+        >>> sorted(key for key in loss(data).keys() if key.startswith("loss_"))
+        ['loss_actor', 'loss_alpha', 'loss_cost_critic', 'loss_lagrange', 'loss_qvalue']
     """
 
     @dataclass
