@@ -114,6 +114,7 @@ def make_bench_loss(
         action_dim=action_dim,
         threshold=task.threshold,
         options=ConstraintOptions(hidden=hidden, **{"loc_range": task.loc_range, **loss_kwargs}),
+        cost_limit=task.cost_limit,  # the measured multipliers' D
     ).to(device)
 
 

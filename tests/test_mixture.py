@@ -22,6 +22,7 @@ from torchrl_scvar import (
     wasserstein1_between,
     wasserstein1_to_samples,
 )
+from torchrl_scvar.mixture.density import solve_quantile
 
 f64 = torch.float64
 
@@ -353,3 +354,16 @@ def test_a_dead_component_is_reseeded_by_splitting_the_heaviest_and_live_mixture
         torch.testing.assert_close(new[1], old[1])
     # The pair keeps the heaviest's mean; the mixture's mean moves only by the dead component's share.
     assert abs(float((new_loc[0] * new_weight[0]).sum() - (loc[0] * weight[0]).sum())) < 0.005 * 5 + 1e-6
+
+
+def test_the_quantile_solver_stops_at_a_converged_root_instead_of_bisecting_away():
+    """Newton converges from one side of the root, which then sits on its bracket's end: a solver that only tests
+    the bracket's width bisects away from it for ~40 more iterations. Within 12 iterations every row is solved."""
+    generator = torch.Generator().manual_seed(0)
+    loc = torch.rand(256, 4, generator=generator, dtype=f64) * 10
+    scale = torch.rand(256, 4, generator=generator, dtype=f64) + 0.1
+    weight = torch.softmax(torch.randn(256, 4, generator=generator, dtype=f64), -1)
+    for level in (0.5, 0.9):
+        root = solve_quantile(torch.tensor(level, dtype=f64), loc, scale, weight, max_iter=12)
+        error = (mixture_cdf(root[:, None], loc, scale, weight)[:, 0] - level).abs()
+        assert error.max().item() < 1e-11

@@ -154,7 +154,10 @@ def solve_quantile(prob: Tensor, loc: Tensor, scale: Tensor, weight: Tensor, max
         )
         candidate = torch.where(use_newton, newton, 0.5 * (low + high))
         step_before_last = torch.where(solving, root - candidate, step_before_last)
-        converged = (error == 0) | (high - low <= 1e-13 * (1 + root.abs())) | (candidate == root)
+        # A Newton step below the tolerance ends the row too: from the root's own side it stays on the bracket's
+        # end, where bisection would walk away from a converged root (40 halvings in 4 of 10 rows).
+        tolerance = 1e-13 * (1 + root.abs())
+        converged = (error == 0) | (high - low <= tolerance) | (candidate == root) | (newton_step.abs() <= tolerance)
         solving = solving & ~converged
         root = torch.where(solving, candidate, root)
     return torch.where(high > low, root, low)
