@@ -28,7 +28,7 @@ __all__ = [
     "make_value",
 ]
 
-COST_CRITIC_KINDS = ("scalar", "gaussian", "ensemble", "gmm")
+COST_CRITIC_KINDS = ("scalar", "gaussian", "ensemble", "gmm", "quantile")
 
 POSITIVE_MAPS = ("softplus", "abs")
 
@@ -208,6 +208,7 @@ def make_cost_critic(
     - ``"scalar"``: writes ``"cost_value"`` ``[*batch, 1]`` (SAC-Lag; one member of a CAL ensemble).
     - ``"gaussian"``: writes ``"cost_value"`` and ``"cost_variance"`` (WC-SAC).
     - ``"gmm"``: writes ``"cost_loc"``, ``"cost_scale"``, ``"cost_weight"`` ``[*batch, K]``.
+    - ``"quantile"``: writes ``"cost_quantiles"`` ``[*batch, N]``, N = ``num_components`` (QR-DQN's quantiles).
 
     ``in_features`` is the size of the concatenated inputs (observation + action for (s, a) critics, the
     observation for PPO's state critics). An ensemble (CAL) is one ``"scalar"`` network replicated by the loss.
@@ -223,6 +224,10 @@ def make_cost_critic(
     if kind == "gaussian":
         return TensorDictModule(
             StackedCritic(in_features, hidden), in_keys=in_keys, out_keys=["cost_value", "cost_variance"]
+        )
+    if kind == "quantile":
+        return TensorDictModule(
+            _Trunk(in_features, hidden, num_components), in_keys=in_keys, out_keys=["cost_quantiles"]
         )
     if loc_range is None:
         raise ValueError(

@@ -154,10 +154,12 @@ def solve_quantile(prob: Tensor, loc: Tensor, scale: Tensor, weight: Tensor, max
         )
         candidate = torch.where(use_newton, newton, 0.5 * (low + high))
         step_before_last = torch.where(solving, root - candidate, step_before_last)
-        # A Newton step below the tolerance ends the row too: from the root's own side it stays on the bracket's
-        # end, where bisection would walk away from a converged root (40 halvings in 4 of 10 rows).
+        # A Newton step below the tolerance at a CDF error of a few ulps ends the row too: from the root's own side
+        # the root sits on the bracket's end, where bisection would walk away from it (40 halvings in 4 of 10
+        # rows). The error test keeps a point mass's jump, where the density is ~1 / 1e-300, out of it.
         tolerance = 1e-13 * (1 + root.abs())
-        converged = (error == 0) | (high - low <= tolerance) | (candidate == root) | (newton_step.abs() <= tolerance)
+        settled = (newton_step.abs() <= tolerance) & (error.abs() <= 64 * torch.finfo(error.dtype).eps)
+        converged = (error == 0) | (high - low <= tolerance) | (candidate == root) | settled
         solving = solving & ~converged
         root = torch.where(solving, candidate, root)
     return torch.where(high > low, root, low)

@@ -9,6 +9,7 @@ from torchrl_scvar.objectives.cost_critics import (
     EnsembleCostCritic,
     GaussianCostCritic,
     GMMCostCritic,
+    QuantileCostCritic,
     ScalarCostCritic,
 )
 from torchrl_scvar.objectives.host import ConstraintHost
@@ -40,6 +41,7 @@ __all__ = [
     "MEASURED_SIGNALS",
     "MeasuredMultiplier",
     "PPO_ALGORITHMS",
+    "QuantileCostCritic",
     "REGRESSIONS",
     "SafePPOLoss",
     "SafeSACLoss",

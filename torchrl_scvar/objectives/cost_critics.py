@@ -10,6 +10,7 @@ scalar        E[C] as a point (K = 1, scale 0)              TD(0) regression (SA
 gaussian      N(mean, variance) (K = 1)                     WC-SAC's mean and variance critics
 ensemble      E point estimates (K = E, weights 1/E)        one TD(0) target per member (CAL)
 gmm           K-component mixture                           Bellman-EM targets, then regression (GMM-SSAC)
+quantile      N quantiles as equal-weight points (K = N)    quantile Huber regression on c + gamma theta' (QR-DQN)
 ============  ============================================  ===================================================
 
 A kind never owns the network's parameters: :class:`~torchrl_scvar.objectives.CostConstraint` converts the
@@ -32,8 +33,11 @@ __all__ = [
     "EnsembleCostCritic",
     "GMMCostCritic",
     "GaussianCostCritic",
+    "QuantileCostCritic",
     "REGRESSIONS",
     "ScalarCostCritic",
+    "quantile_huber_loss",
+    "quantile_levels",
 ]
 
 REGRESSIONS = ("parameters", "moments")
@@ -294,3 +298,71 @@ class GMMCostCritic(CostCritic):
             + goal_weight * ((loc - goal_loc) / rms).square()
             + goal_weight * ((scale.square() - spread) / rms.square()).square()
         ).sum(-1)
+
+
+def quantile_levels(num_quantiles: int, *, dtype=torch.float32, device=None) -> Tensor:
+    """The levels ``tau_i = (2 i - 1) / (2 N)``, i = 1..N, whose quantiles minimise the 1-Wasserstein distance to a
+    law among N equal-weight points (Dabney et al. 2018, Lemma 2): ``[N]``."""
+    check_positive_int(num_quantiles, "num_quantiles")
+    return (torch.arange(num_quantiles, dtype=dtype, device=device) + 0.5) / num_quantiles
+
+
+def quantile_huber_loss(prediction: Tensor, target: Tensor, kappa: float = 1.0) -> Tensor:
+    """QR-DQN's quantile Huber loss of predicted quantiles ``[*batch, N]`` (at :func:`quantile_levels`) against
+    target samples ``[*batch, M]``: ``sum_i mean_j |tau_i - 1{u_ij < 0}| H_kappa(u_ij) / kappa``, ``u_ij =
+    target_j - prediction_i``, ``H_kappa`` the Huber loss (``0.5 u^2`` within kappa, ``kappa (|u| - kappa / 2)``
+    beyond). Its minimiser over the prediction tends to the target law's quantiles as kappa -> 0. ``[*batch]``."""
+    if not kappa > 0:
+        raise ValueError(f"kappa must be > 0; got {kappa}.")
+    levels = quantile_levels(prediction.shape[-1], dtype=prediction.dtype, device=prediction.device)
+    error = target.unsqueeze(-2) - prediction.unsqueeze(-1)  # [*batch, N, M]
+    huber = torch.nn.functional.huber_loss(error, torch.zeros_like(error), reduction="none", delta=kappa)
+    weight = (levels.unsqueeze(-1) - (error.detach() < 0).to(error.dtype)).abs()
+    return (weight * huber / kappa).mean(-1).sum(-1)
+
+
+class QuantileCostCritic(CostCritic):
+    """A quantile critic of the cost return (QR-DQN, Dabney et al. 2018), as the SRCPO repository's distributional
+    baselines (SDAC, SDPO, CVaR-CPO, SRCPO) use: the network writes N values ``"cost_quantiles"`` ``[*batch, N]``,
+    the quantiles at :func:`quantile_levels`. As a mixture they are N equal-weight points, so ``mixture_cvar`` reads
+    their CVaR (the mean of the upper alpha share of the points) and ``gaussian_cvar`` SDAC's ``mean + std
+    phi(Phi^-1(alpha)) / alpha`` of them.
+
+    Target: ``c + gamma (1 - terminated) theta'_j``, the target network's N quantiles at (s', a') mapped through the
+    Bellman operator; loss: :func:`quantile_huber_loss` (``kappa`` 1, QR-DQN's).
+
+    Args:
+        network: writes ``[*batch, num_quantiles]`` (:func:`~torchrl_scvar.modules.make_cost_critic` ``"quantile"``).
+        num_quantiles: N (the SRCPO repository: 25 per critic).
+        kappa: the Huber threshold.
+    """
+
+    def __init__(self, network: TensorDictModule, num_quantiles: int = 25, *, kappa: float = 1.0) -> None:
+        super().__init__(network)
+        check_positive_int(num_quantiles, "num_quantiles")
+        if not kappa > 0:
+            raise ValueError(f"kappa must be > 0; got {kappa}.")
+        self._num_quantiles, self.kappa = num_quantiles, kappa
+
+    @property
+    def num_components(self) -> int:
+        return self._num_quantiles
+
+    def mixture(self, output):
+        quantiles = output.get(self.out_keys[0])
+        if quantiles.shape[-1] != self._num_quantiles:
+            raise ValueError(
+                f"the quantile critic network outputs {quantiles.shape[-1]} values; num_quantiles is "
+                f"{self._num_quantiles}."
+            )
+        return (
+            quantiles,
+            quantiles.new_zeros(quantiles.shape),
+            quantiles.new_full(quantiles.shape, 1 / quantiles.shape[-1]),
+        )
+
+    def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
+        return (_td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0])).detach(),)
+
+    def regression_loss(self, prediction, target):
+        return quantile_huber_loss(prediction.get(self.out_keys[0]), target[0], self.kappa)
