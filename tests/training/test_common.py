@@ -26,20 +26,22 @@ def test_a_stop_signal_is_noted_for_the_next_safe_point_and_a_second_one_raises_
     assert not stop_requested()  # outside the block nothing is pending
 
 
-def test_training_rates_and_eta_leave_the_warm_up_out(monkeypatch):
-
-    now = iter([0.0, 1.0, 2.0, 3.0, 13.0])
+def test_training_rates_and_eta_leave_the_warm_up_and_the_compiling_batch_out(monkeypatch):
+    now = iter([0.0, 1.0, 2.0, 12.0, 100.0, 120.0, 130.0])
     monkeypatch.setattr(common.time, "perf_counter", lambda: next(now))
     clock = common.TrainingClock(frames=0, updates=0, warmup_frames=100)
     assert clock.tick(50, 0) == {"warmup_fps": 50.0} and clock.phase(50) == "warm-up"
-    assert clock.tick(100, 0) == {"warmup_fps": 50.0}
-    assert clock.tick(150, 50) == {} and clock.phase(150) == "training"  # the training clock starts here
-    # 50 frames and 50 updates in 10 s of training; the warm-up's 50 frames/s are not mixed in.
-    rates = clock.tick(200, 100)
+    # The batch that reaches the warm-up's end runs the first updates (and compiles): no rate, the clock starts.
+    assert clock.phase(100) == "training" and clock.tick(100, 50) == {}
+    # 50 frames and 50 updates in 10 s of training; neither the warm-up's 50 frames/s nor the first batch is in.
+    rates = clock.tick(150, 100)
     assert rates == {"fps": 5.0, "updates_per_s": 5.0}
-    bar = common.ProgressBar(total=1200, initial=0, enabled=False)
-    bar.update(200, clock.phase(200), rates)
+    bar = common.ProgressBar(total=1150, initial=0, enabled=False)
+    bar.update(150, clock.phase(150), rates)
     assert bar.recent["eta"] == "3m20s"  # 1000 frames left at 5 frames/s
+    resumed = common.TrainingClock(frames=500, updates=400, warmup_frames=100)
+    assert resumed.tick(550, 450) == {}  # a resumed process compiles again
+    assert resumed.tick(600, 500) == {"fps": 5.0, "updates_per_s": 5.0}
 
 
 def test_progress_bar_keeps_its_fields_and_is_quiet_without_a_terminal(capsys):

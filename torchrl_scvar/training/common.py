@@ -157,21 +157,24 @@ def stop_requested() -> bool:
 
 class TrainingClock:
     """Frames/s and updates/s of the training phase alone: the random warm-up (no updates, so several times faster)
-    is timed as its own phase and never mixed into the training rates or the ETA."""
+    is timed as its own phase and never mixed into the training rates or the ETA, and neither is the first batch of
+    updates in each process, which compiles (a resumed run compiles again)."""
 
     def __init__(self, frames: int, updates: int, warmup_frames: int) -> None:
         self.warmup_frames = warmup_frames
         self._start = (time.perf_counter(), frames, updates)
-        self._training_start = None if frames < warmup_frames else self._start
+        self._training_start = None
 
     def phase(self, frames: int) -> str:
-        return "warm-up" if frames <= self.warmup_frames else "training"
+        """``"warm-up"`` before the batch that reaches the warm-up's end (which runs the first updates), else
+        ``"training"``."""
+        return "warm-up" if frames < self.warmup_frames else "training"
 
     def tick(self, frames: int, updates: int) -> dict[str, float]:
         """The rates after a batch: ``warmup_fps`` during the warm-up; ``fps`` and ``updates_per_s`` of the
-        training phase from its second batch on (its first starts the clock, as the warm-up's last batch ends)."""
+        training phase from its second batch in this process on (its first starts the clock)."""
         now = time.perf_counter()
-        if frames <= self.warmup_frames:
+        if self.phase(frames) == "warm-up":
             start, start_frames, _ = self._start
             return {"warmup_fps": (frames - start_frames) / max(now - start, 1e-9)}
         if self._training_start is None:
