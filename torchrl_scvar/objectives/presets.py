@@ -42,7 +42,8 @@ say where it stands.
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
 ``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR) and ``gmm_sppo`` (GMM critic,
-SCVaR). The paper's other PPO baselines (CPPO, CVaR-CPO, SDAC, SDPO, SRCPO) are not implemented.
+SCVaR). The paper's other PPO baselines (CPPO, CVaR-CPO, SDAC, SDPO, SRCPO) are not presets yet
+(:class:`~torchrl_scvar.objectives.QuantileCostCritic` and :mod:`torchrl_scvar.trust_region` are pieces of theirs).
 """
 
 from __future__ import annotations
