@@ -1,4 +1,5 @@
-"""Per-update time of GMM-SPPO against PPO-Lag (and PPO) on one minibatch and 256x256 networks, measured in one run.
+"""Per-update time of GMM-SPPO and the SRCPO repository's baselines (CPPO, CVaR-CPO, SDPO) against PPO-Lag (and
+PPO) on one minibatch and 256x256 networks, measured in one run.
 Goal on 2 CPU cores: GMM-SPPO at most 1.25x PPO-Lag at K = 4. An update is one minibatch step: the loss, backward,
 an Adam step and the cost critic's soft target update. Also measured: ``compute_advantages`` on the whole collected
 batch (GAE, cost GAE and the cost critic's targets, once per batch), and the per-batch total with the recipe's
@@ -46,6 +47,12 @@ def make_ppo_case(
     batch = random_transitions(batch_size, OBSERVATION_DIM, ACTION_DIM, device, generator)
     batch.set("action_log_prob", -torch.rand(batch_size, generator=generator).to(device))
     batch.set("is_init", torch.zeros(batch_size, 1, dtype=torch.bool, device=device))
+    # CPPO's and CVaR-CPO's running discounted episode cost and step count: one episode over the batch.
+    spent = torch.cat([torch.zeros(1, 1, device=device), batch.get(("next", "cost")).cumsum(0)])
+    steps = torch.arange(batch_size + 1, device=device, dtype=torch.float32).unsqueeze(-1)
+    batch.update({"discounted_episode_cost": spent[:-1], "episode_steps": steps[:-1]})
+    batch.set(("next", "discounted_episode_cost"), spent[1:])
+    batch.set(("next", "episode_steps"), steps[1:])
 
     def advantages() -> None:
         loss.compute_advantages(batch)
@@ -86,6 +93,9 @@ def main() -> None:
         "gmm_sppo K=4": {"num_components": 4},
         "gmm_sppo K=8": {"num_components": 8},
         "gmm_sppo K=4, compiled EM=False": {"num_components": 4, "compiled_em": False},
+        "cppo": {},
+        "cvar_cpo": {},
+        "sdpo": {},
     }
     closures = {
         name: make_ppo_case(name.split()[0], device, args.batch, args.minibatch, **kw) for name, kw in cases.items()

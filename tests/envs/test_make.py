@@ -54,3 +54,19 @@ def test_a_cost_entry_of_the_wrong_dtype_or_shape_is_refused():
 def test_num_envs_is_refused_for_safety_gymnasium_before_importing_it():
     with pytest.raises(ValueError, match="num_envs > 1 is not available for SafetyCarGoal1"):
         make_env("SafetyCarGoal1", num_envs=2)
+
+
+def test_the_discounted_cost_sum_is_each_episodes_discounted_cost_so_far():
+    env = make_env("RiskToy", num_envs=3, seed=0, cost_discount=0.9)
+    data = env.rollout(25, break_when_any_done=False)
+    cost, done = data["next", "cost"], data["next", "done"]
+    expected, total, steps = torch.empty_like(cost), torch.zeros_like(cost[:, 0]), torch.zeros_like(cost[:, 0])
+    for t in range(cost.shape[1]):
+        total = total + 0.9**steps * cost[:, t]
+        expected[:, t], steps = total, steps + 1
+        total, steps = torch.where(done[:, t], 0.0, total), torch.where(done[:, t], 0.0, steps)
+    assert done.any()
+    torch.testing.assert_close(data["next", "discounted_episode_cost"], expected)
+    assert "discounted_episode_cost" not in make_env("RiskToy").observation_spec.keys()
+    with pytest.raises(ValueError, match="cost_discount"):
+        make_env("RiskToy", cost_discount=1.5)

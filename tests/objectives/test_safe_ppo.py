@@ -15,6 +15,8 @@ from torchrl_scvar.objectives import (
     make_safe_ppo_loss,
 )
 
+# The presets of SafePPOLoss (CPPO and SDPO have their own losses: tests/objectives/test_cppo.py, test_sdpo.py).
+PENALTY_PRESETS = sorted(name for name, preset in PPO_ALGORITHMS.items() if preset.policy_step == "penalty")
 PPO_TERMS = ("loss_objective", "loss_critic", "loss_entropy", "entropy", "clip_fraction")
 
 
@@ -179,10 +181,10 @@ def test_bad_input_is_rejected():
     loss = make_loss("gmm_sppo")
     with pytest.raises(KeyError, match="compute_advantages"):
         loss(collected_batch(loss.actor_network).reshape(-1))
-    assert set(PPO_ALGORITHMS) == {"ppo", "ppo_lag", "cvar_ppo", "gmm_sppo"}
+    assert set(PENALTY_PRESETS) == {"ppo", "ppo_lag", "cvar_ppo", "gmm_sppo"}
 
 
-@pytest.mark.parametrize("algorithm", sorted(PPO_ALGORITHMS))
+@pytest.mark.parametrize("algorithm", PENALTY_PRESETS)
 def test_every_ppo_preset_writes_its_out_keys_and_stores_each_tensor_once(algorithm):
     loss = make_loss(algorithm)
     data = loss.compute_advantages(collected_batch(loss.actor_network)).reshape(-1)

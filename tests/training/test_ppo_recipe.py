@@ -19,9 +19,25 @@ def test_every_ppo_preset_trains_on_the_toy_env_with_two_workers(algorithm, tmp_
     assert summary["frames"] == 256
     _, updates = read_scalar(tmp_path / "run", "train/updates")
     assert updates[-1] == 4 * 2 * 2  # 4 batches of 64 frames, 2 epochs of 2 minibatches of 32
-    if PPO_ALGORITHMS[algorithm].constrained:
+    if PPO_ALGORITHMS[algorithm].policy_step == "penalty" and PPO_ALGORITHMS[algorithm].constrained:
         _, kappa = read_scalar(tmp_path / "run", "loss/kappa")
         assert (kappa >= 0).all()
+
+
+@pytest.mark.parametrize("algorithm", ["cppo", "cvar_cpo", "sdpo"])
+def test_the_srcpo_repositorys_baselines_train_on_the_toy_env(algorithm, tmp_path):
+    # d = 0: every batch violates, so CPPO's and CVaR-CPO's lambda grows batch by batch and SDPO steps down its
+    # critic's CVaR.
+    summary = run(toy_config(tmp_path / "run", f"algorithm={algorithm}", "threshold=0.0", recipe="ppo_scvar"))
+    assert summary["frames"] == 256
+    if algorithm in ("cppo", "cvar_cpo"):
+        _, lagrange = read_scalar(tmp_path / "run", "loss/lambda")
+        _, risk = read_scalar(tmp_path / "run", "loss/risk")
+        assert (risk > 0).all() and (np.diff(lagrange) > 0).all()
+    else:
+        _, violated = read_scalar(tmp_path / "run", "loss/violated")
+        _, risk = read_scalar(tmp_path / "run", "loss/risk")
+        assert (violated == 1).all() and np.isfinite(risk).all()
 
 
 def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
@@ -83,3 +99,29 @@ def test_a_stop_during_the_last_batchs_epochs_collects_that_batch_again_on_resum
     summary = run(toy_config(run_dir, f"resume={run_dir}", recipe="ppo_scvar"), [f"resume={run_dir}"])
     assert summary["frames"] == 256 and summary["interrupted"] == 0.0
     assert read_scalar(run_dir, "train/updates")[0].tolist() == [64, 128, 192, 256]
+
+
+@pytest.mark.parametrize(
+    "overrides, expected",
+    [
+        (["algorithm=cppo", "loss.dual_signal=initial"], "loss.dual_signal: no effect for algorithm=cppo (its policy"),
+        (["algorithm=cppo", "optim.lr.cost_critic=0.001"], "optim.lr.cost_critic: no effect for algorithm=cppo"),
+        (["algorithm=sdpo", "loss.dual=statewise"], "loss.dual: no effect for algorithm=sdpo"),
+        (["algorithm=sdpo", "loss.num_components=8"], "loss.num_components: no effect for algorithm=sdpo"),
+        (["algorithm=cvar_cpo", "loss.dual_signal=episode_cost"], "loss.dual_signal: no effect for algorithm=cvar_cpo"),
+        (["algorithm=cppo", "loss.alpha=1.5"], "loss.alpha=1.5 must be"),
+    ],
+)
+def test_options_the_srcpo_baselines_do_not_read_are_refused_before_work(tmp_path, overrides, expected):
+    with pytest.raises(ConfigError) as error:
+        run(toy_config(tmp_path / "run", *overrides, recipe="ppo_scvar"), overrides)
+    assert expected in str(error.value)
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_srcpo_baselines_read_their_tail_level():
+    from torchrl_scvar.training.config import ignored_option
+
+    config = {"loss": {"dual": None, "dual_signal": "states"}}
+    for name in ("cppo", "cvar_cpo", "sdpo"):
+        assert ignored_option("loss.alpha", name, PPO_ALGORITHMS[name], config) is None

@@ -23,8 +23,9 @@ from torchrl.envs import (
 from torchrl.envs.libs.gym import default_info_dict_reader, set_gym_backend
 
 from torchrl_scvar._torchrl_internals import reset_mask
+from torchrl_scvar._validation import check_probability
 
-__all__ = ["ENVS", "EnvInfo", "EpisodeCostSum", "check_cost_spec", "env_info", "make_env"]
+__all__ = ["ENVS", "DiscountedCostSum", "EnvInfo", "EpisodeCostSum", "check_cost_spec", "env_info", "make_env"]
 
 
 @dataclass(frozen=True)
@@ -124,6 +125,24 @@ class EpisodeCostSum(RewardSum):
         return tensordict_reset
 
 
+class DiscountedCostSum(EpisodeCostSum):
+    """Sums ``gamma^t c_t`` from each episode's first step into ``discounted_episode_cost``: the Monte-Carlo
+    discounted cost of the episode so far, which CPPO constrains (:class:`~torchrl_scvar.objectives.CPPOLoss`). The
+    step index t lives in ``episode_steps`` (both reset to 0 with the episode)."""
+
+    def __init__(self, gamma: float, in_key: NestedKey = "cost"):
+        super().__init__(in_keys=(in_key, in_key), out_keys=("discounted_episode_cost", "episode_steps"))
+        self.gamma = gamma
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        total_key, steps_key = self.out_keys
+        steps = tensordict.get(steps_key)
+        cost = next_tensordict.get(self.in_keys[0])
+        next_tensordict.set(total_key, tensordict.get(total_key) + self.gamma**steps * cost)
+        next_tensordict.set(steps_key, steps + 1)
+        return next_tensordict
+
+
 def check_cost_spec(env: EnvBase, cost_key: NestedKey = "cost") -> None:
     """Raise unless ``env`` writes a float32 cost at ``cost_key`` with the reward's shape."""
     specs = env.full_observation_spec
@@ -200,6 +219,7 @@ def make_env(
     seed: int | None = None,
     device: torch.device | str | None = None,
     num_envs: int = 1,
+    cost_discount: float | None = None,
 ) -> TransformedEnv:
     """A TorchRL environment with costs, by name (see :data:`ENVS`).
 
@@ -216,6 +236,7 @@ def make_env(
         num_envs: copies stepped in one batch: ``RiskToy`` in one tensor op, the velocity tasks as a gymnasium
             ``SyncVectorEnv`` in this process (batch size ``[num_envs]``, copy i seeded ``seed + i``); not
             available for the Safety-Gymnasium tasks.
+        cost_discount: gamma of a :class:`DiscountedCostSum` (``discounted_episode_cost``), for CPPO; None: none.
     """
     info = env_info(name)
     base, transforms = _base_env(name, info, device, num_envs)
@@ -225,6 +246,9 @@ def make_env(
     env.append_transform(InitTracker())
     env.append_transform(RewardSum())
     env.append_transform(EpisodeCostSum())
+    if cost_discount is not None:
+        check_probability(cost_discount, "cost_discount")
+        env.append_transform(DiscountedCostSum(cost_discount))
     check_cost_spec(env)
     env.cost_limit, env.horizon = info.cost_limit, info.horizon
     if seed is not None:

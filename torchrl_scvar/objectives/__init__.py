@@ -12,6 +12,8 @@ from torchrl_scvar.objectives.cost_critics import (
     QuantileCostCritic,
     ScalarCostCritic,
 )
+from torchrl_scvar.objectives.cppo import CPPOLoss
+from torchrl_scvar.objectives.cvar_cpo import CVaRCPOLoss
 from torchrl_scvar.objectives.host import ConstraintHost
 from torchrl_scvar.objectives.lagrange import (
     MEASURED_SIGNALS,
@@ -23,10 +25,13 @@ from torchrl_scvar.objectives.options import ConstraintOptions, TaskConstraint, 
 from torchrl_scvar.objectives.presets import ALGORITHMS, PPO_ALGORITHMS, Algorithm
 from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
+from torchrl_scvar.objectives.sdpo import SDPOLoss
 
 __all__ = [
     "ALGORITHMS",
     "Algorithm",
+    "CPPOLoss",
+    "CVaRCPOLoss",
     "ConstrainedLoss",
     "ConstraintHost",
     "ConstraintOptions",
@@ -45,6 +50,7 @@ __all__ = [
     "REGRESSIONS",
     "SafePPOLoss",
     "SafeSACLoss",
+    "SDPOLoss",
     "StatewiseLagrange",
     "ScalarCostCritic",
     "TaskConstraint",

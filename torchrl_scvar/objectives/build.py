@@ -15,8 +15,11 @@ from torchrl_scvar.objectives.cost_critics import (
     EnsembleCostCritic,
     GaussianCostCritic,
     GMMCostCritic,
+    QuantileCostCritic,
     ScalarCostCritic,
 )
+from torchrl_scvar.objectives.cppo import CPPOLoss
+from torchrl_scvar.objectives.cvar_cpo import CVaRCPOLoss
 from torchrl_scvar.objectives.lagrange import (
     LagrangeMultiplier,
     MeasuredMultiplier,
@@ -33,6 +36,7 @@ from torchrl_scvar.objectives.presets import (
 )
 from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
+from torchrl_scvar.objectives.sdpo import SDPOLoss
 from torchrl_scvar.risk import (
     Expectation,
     GaussianCVaR,
@@ -46,6 +50,9 @@ from torchrl_scvar.risk import (
 )
 
 __all__ = ["make_constraint", "make_risk", "make_safe_ppo_loss", "make_safe_sac_loss"]
+
+# The SRCPO repository's quantiles per cost critic (SDPO's).
+QUANTILES = 25
 
 
 def make_risk(
@@ -126,7 +133,7 @@ def make_constraint(
         spec.cost_critic,
         in_features,
         options.hidden,
-        num_components=options.num_components,
+        num_components=QUANTILES if spec.cost_critic == "quantile" else options.num_components,
         loc_range=options.loc_range,
         min_scale=options.min_scale,
         nonnegative_loc=options.nonnegative_loc,
@@ -139,6 +146,8 @@ def make_constraint(
         critic = GaussianCostCritic(network)
     elif spec.cost_critic == "ensemble":
         critic = EnsembleCostCritic(network, num_members=options.ensemble_size)
+    elif spec.cost_critic == "quantile":
+        critic = QuantileCostCritic(network, QUANTILES)
     else:
         critic = GMMCostCritic(
             network,
@@ -282,10 +291,13 @@ def make_safe_ppo_loss(
     cost_limit: float | None = None,
     options: ConstraintOptions | None = None,
     ppo_kwargs: dict | None = None,
-) -> SafePPOLoss:
-    """The :class:`SafePPOLoss` of a PPO preset (``ppo``, ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``), its value
-    estimator GAE(gamma, gae_lambda); the cost critic is over states. ``threshold`` (d) and ``options`` as in
-    :func:`make_safe_sac_loss`.
+) -> SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss:
+    """The loss of a PPO preset, its value estimator GAE(gamma, gae_lambda): :class:`SafePPOLoss` (``ppo``,
+    ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``; the cost critic is over states), :class:`CPPOLoss` (``cppo``) or
+    :class:`CVaRCPOLoss` (``cvar_cpo``), whose environment writes ``discounted_episode_cost``, or
+    :class:`SDPOLoss` (``sdpo``; the cost critic reads the state and the policy's ``loc`` and ``scale``).
+    ``threshold`` (d) and ``options`` as in :func:`make_safe_sac_loss`; ``dual_signal`` and ``cost_limit`` are
+    SafePPOLoss's.
 
     Examples:
         >>> import torch
@@ -317,24 +329,47 @@ def make_safe_ppo_loss(
             f"options.dual_signal={options.dual_signal!r} is the SAC presets' option; a PPO loss's dual is chosen with "
             f"make_safe_ppo_loss(dual_signal=...), one of {list(DUAL_SIGNALS)}."
         )
-    constraint = make_constraint(
-        algorithm,
-        observation_dim,
-        threshold,
-        gamma=gamma,
-        options=options,
-        in_keys=("observation",),
-        observation_dim=observation_dim,
-    )
-    loss = SafePPOLoss(
-        actor_network,
-        value_network,
-        constraint,
-        dual_signal=dual_signal,
-        cost_limit=cost_limit,
-        gae_lambda=gae_lambda,
-        **(ppo_kwargs or {}),
-    )
+    spec = PPO_ALGORITHMS[algorithm]
+    options = ConstraintOptions() if options is None else options
+    if spec.policy_step == "cppo":
+        alpha = spec.alpha if options.alpha is None else options.alpha
+        loss = CPPOLoss(actor_network, value_network, threshold=threshold, alpha=alpha, gamma=gamma, **ppo_kwargs or {})
+    elif spec.policy_step == "log_barrier":
+        # The critic reads the policy's parameters at s: the action's loc and scale.
+        action_dim = actor_network.spec["action"].shape[-1]
+        constraint = make_constraint(
+            algorithm,
+            observation_dim + 2 * action_dim,
+            threshold,
+            gamma=gamma,
+            options=options,
+            in_keys=("observation", "loc", "scale"),
+        )
+        loss = SDPOLoss(actor_network, value_network, constraint, **ppo_kwargs or {})
+    elif spec.policy_step == "cvar_cpo":
+        constraint = make_constraint(
+            algorithm, observation_dim, threshold, gamma=gamma, options=options, in_keys=("observation",)
+        )
+        loss = CVaRCPOLoss(actor_network, value_network, constraint, gae_lambda=gae_lambda, **ppo_kwargs or {})
+    else:
+        constraint = make_constraint(
+            algorithm,
+            observation_dim,
+            threshold,
+            gamma=gamma,
+            options=options,
+            in_keys=("observation",),
+            observation_dim=observation_dim,
+        )
+        loss = SafePPOLoss(
+            actor_network,
+            value_network,
+            constraint,
+            dual_signal=dual_signal,
+            cost_limit=cost_limit,
+            gae_lambda=gae_lambda,
+            **(ppo_kwargs or {}),
+        )
     loss.make_value_estimator(ValueEstimators.GAE, gamma=gamma, lmbda=gae_lambda)
     return loss
 

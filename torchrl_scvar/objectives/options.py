@@ -24,7 +24,7 @@ from torchrl_scvar.modules import POSITIVE_MAPS
 from torchrl_scvar.objectives.constraint import DUALS, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import REGRESSIONS
 from torchrl_scvar.objectives.lagrange import MEASURED_SIGNALS
-from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, TAIL_RISKS, Algorithm
+from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, Algorithm
 
 __all__ = [
     "OPTION_SCOPES",
@@ -46,7 +46,7 @@ def _option(default, accepted: Number | Choice | Switch | Interval, scope: str =
 OPTION_SCOPES: dict[str, Callable[[Algorithm, str, str], str | None]] = {
     "constraint": lambda algorithm, dual, signal: None,
     "tail": lambda algorithm, dual, signal: (
-        None if algorithm.risk in TAIL_RISKS else f"its risk, {algorithm.risk}, has no tail level"
+        None if algorithm.alpha is not None else f"its risk, {algorithm.risk}, has no tail level"
     ),
     "gmm": lambda algorithm, dual, signal: (
         None if algorithm.cost_critic == "gmm" else f"its cost critic is {algorithm.cost_critic}, not a GMM"
@@ -90,6 +90,8 @@ def ignored_by_preset(option: str, algorithm: Algorithm, dual: str, signal: str)
     ``dual`` and ``dual_signal``, or None."""
     if not algorithm.constrained:
         return "it has no cost constraint"
+    if algorithm.policy_step != "penalty" and option != "alpha":
+        return f"its policy step, {algorithm.policy_step}, reads only the tail level alpha"
     scope = {field.name: field for field in dataclasses.fields(ConstraintOptions)}[option].metadata["scope"]
     return OPTION_SCOPES[scope](algorithm, dual, signal)
 

@@ -41,8 +41,11 @@ candidate, not a recommendation: docs/toy_demo.md (five seeds on three toys) and
 say where it stands.
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
-``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR) and ``gmm_sppo`` (GMM critic,
-SCVaR). The paper's other PPO baselines (CPPO, CVaR-CPO, SDAC, SDPO, SRCPO) are not presets yet
+``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR), ``gmm_sppo`` (GMM critic,
+SCVaR), and three of the paper's PPO-family baselines as the SRCPO repository implements them, each with its own
+policy step: ``cppo`` (:mod:`~torchrl_scvar.objectives.cppo`), ``cvar_cpo`` (:mod:`~torchrl_scvar.objectives.cvar_cpo`)
+and ``sdpo`` (:mod:`~torchrl_scvar.objectives.sdpo`), each at the reference's alpha 0.25. SDAC and SRCPO are not
+presets yet
 (:class:`~torchrl_scvar.objectives.QuantileCostCritic` and :mod:`torchrl_scvar.trust_region` are pieces of theirs).
 """
 
@@ -53,6 +56,7 @@ from dataclasses import dataclass
 __all__ = [
     "ACTOR_RISKS",
     "ALGORITHMS",
+    "POLICY_STEPS",
     "PPO_ALGORITHMS",
     "PRESET_OPTIONS",
     "RISKS",
@@ -65,6 +69,7 @@ RISKS = ("expectation", "gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "uc
 TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
 """The risks with a tail level alpha."""
 ACTOR_RISKS = ("constraint", *RISKS)
+POLICY_STEPS = ("penalty", "cppo", "cvar_cpo", "log_barrier")
 """What the actor's step may follow: the constraint's own risk, or another measure (:class:`SteeredRisk`)."""
 
 
@@ -83,10 +88,19 @@ class Algorithm:
     options: tuple[tuple[str, object], ...] = ()
     """The preset's own values of the :data:`PRESET_OPTIONS` of :class:`ConstraintOptions` (the paper's
     elsewhere); a user's explicit value wins."""
+    policy_step: str = "penalty"
+    """How the constraint enters the policy's step (:data:`POLICY_STEPS`): ``"penalty"``, a multiplier times the
+    risk (every SAC preset; the PPO recipe's :class:`SafePPOLoss`), ``"cppo"`` (:class:`CPPOLoss`), ``"cvar_cpo"``
+    (:class:`CVaRCPOLoss`) or ``"log_barrier"`` (:class:`SDPOLoss`)."""
 
     @property
     def constrained(self) -> bool:
-        return self.cost_critic is not None
+        return self.cost_critic is not None or self.policy_step != "penalty"
+
+    @property
+    def reads_discounted_cost(self) -> bool:
+        """Whether its loss reads each episode's discounted cost so far (``make_env(..., cost_discount=gamma)``)."""
+        return self.policy_step in ("cppo", "cvar_cpo")
 
 
 # gmm_ssac_plus's fixes of the toy study (ours), which gmm_ssac_measured keeps.
@@ -194,6 +208,29 @@ PPO_ALGORITHMS: dict[str, Algorithm] = {
         "CVaR-PPO: Gaussian cost critic (mean and variance), Gaussian CVaR", "gaussian", "gaussian_cvar", alpha=0.5
     ),
     "gmm_sppo": Algorithm("GMM-SPPO: GMM safety critic over states, SCVaR (App. E.7)", "gmm", "scvar", alpha=0.5),
+    "cppo": Algorithm(
+        "CPPO (the SRCPO repository's): no cost critic; PPO-clip on A_r - lambda (C - VaR)+, C the episode's "
+        "Monte-Carlo discounted cost, lambda and VaR stepped on CVaR_alpha(C) - d once per batch",
+        alpha=0.25,
+        policy_step="cppo",
+    ),
+    "cvar_cpo": Algorithm(
+        "CVaR-CPO (the SRCPO repository's): a quantile cost critic over states, the expected shortfall over a "
+        "remaining budget (b_0 = VaR) as the cost value, PPO-clip on A_r - lambda A_c, lambda and VaR stepped on "
+        "the critic's CVaR_alpha - d once per batch",
+        "quantile",
+        "mixture_cvar",
+        alpha=0.25,
+        policy_step="cvar_cpo",
+    ),
+    "sdpo": Algorithm(
+        "SDPO (the SRCPO repository's): a quantile cost critic at (s, loc(s), scale(s)), a log-barrier on its mean "
+        "CVaR, the CVaR alone where it exceeds d",
+        "quantile",
+        "mixture_cvar",
+        alpha=0.25,
+        policy_step="log_barrier",
+    ),
 }
 
 

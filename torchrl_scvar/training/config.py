@@ -214,12 +214,17 @@ def _dotted_keys(config: Mapping, prefix: str = "") -> list[str]:
 
 # Keys outside the options of ConstraintOptions that only a constrained preset reads.
 CONSTRAINT_KEYS = ("threshold", "optim.lr.cost_critic", "optim.lr.lagrange")
+# The keys of a learned multiplier (SafePPOLoss's), and of a cost critic: CPPO has neither, SDPO no multiplier.
+MULTIPLIER_KEYS = ("loss.dual_signal", "loss.dual", "loss.dual_cap", "loss.dual_warmup", "optim.lr.lagrange")
+CRITIC_KEYS = ("optim.lr.cost_critic", "optim.target_update_tau")
 
 
 def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -> str | None:
     """Why the option ``key`` has no effect for the preset ``name`` (``algorithm``) of ``config``, or None."""
     if key in CONSTRAINT_KEYS and not algorithm.constrained:
         return "it has no cost constraint"
+    if algorithm.policy_step != "penalty" and key in MULTIPLIER_KEYS + (() if algorithm.cost_critic else CRITIC_KEYS):
+        return f"its policy step, {algorithm.policy_step}, learns no multiplier by gradient and no other critic"
     option = option_keys().get(key)
     if option is None or (name in PPO_ALGORITHMS and key == "loss.dual_signal"):  # SafePPOLoss's own signal
         return None

@@ -26,8 +26,12 @@ from torchrl.weight_update import SharedMemWeightSyncScheme
 from torchrl_scvar.envs import make_env
 from torchrl_scvar.modules import make_actor, make_qvalue, make_value
 from torchrl_scvar.objectives import (
+    PPO_ALGORITHMS,
+    CPPOLoss,
+    CVaRCPOLoss,
     SafePPOLoss,
     SafeSACLoss,
+    SDPOLoss,
     make_safe_ppo_loss,
     make_safe_sac_loss,
 )
@@ -83,9 +87,11 @@ def make_sac_loss(settings: Settings, env: EnvBase) -> tuple[SafeSACLoss, torch.
     return loss, actor
 
 
-def make_ppo_loss(settings: Settings, env: EnvBase) -> tuple[SafePPOLoss, torch.nn.Module]:
-    """The PPO preset's :class:`~torchrl_scvar.objectives.SafePPOLoss` (with its networks, sized for ``env``) and
-    the actor that collects data (recording its log-probabilities)."""
+def make_ppo_loss(
+    settings: Settings, env: EnvBase
+) -> tuple[SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss, torch.nn.Module]:
+    """The PPO preset's loss (:func:`~torchrl_scvar.objectives.make_safe_ppo_loss`, with its networks, sized for
+    ``env``) and the actor that collects data (recording its log-probabilities)."""
     config, loss_config = settings.config, settings.config["loss"]
     observation_dim = env.observation_spec["observation"].shape[-1]
     actor = make_actor(observation_dim, env.action_spec_unbatched, settings.hidden, return_log_prob=True)
@@ -153,13 +159,16 @@ def _parameters(group) -> list:
 
 
 def make_env_factory(config: Mapping, seed_offset: int = 0) -> Callable[[], EnvBase]:
-    """A picklable factory of the configured env (collector workers are spawned and call it themselves)."""
+    """A picklable factory of the configured env (collector workers are spawned and call it themselves); CPPO's and
+    CVaR-CPO's also sum each episode's discounted cost."""
+    preset = PPO_ALGORITHMS.get(config["algorithm"])
     return functools.partial(
         make_env,
         config["env"],
         seed=config["seed"] + seed_offset,
         device=config["env_device"],
         num_envs=config["collector"]["num_envs"],
+        cost_discount=config["gamma"] if preset is not None and preset.reads_discounted_cost else None,
     )
 
 
