@@ -451,3 +451,19 @@ def test_risk_module_arguments_are_checked():
         SCVaR(0.1, weight_floor=1.0)
     with pytest.raises(ValueError, match="first must be a RiskMeasure"):
         MaxRisk(0.1, SCVaR(0.1))
+
+
+@pytest.mark.parametrize("size, alpha", [(25, 0.25), (20, 0.25), (7, 0.1), (10, 1.0), (4, 0.5)])
+def test_the_quantile_cvar_is_the_exact_cvar_of_equal_weight_points(size, alpha):
+    from torchrl_scvar.risk import quantile_cvar
+
+    torch.manual_seed(size)
+    points = torch.randn(6, size, dtype=torch.float64)
+    # The upper alpha share of the mass: the largest points whole, the next one for the fraction left.
+    ordered = points.sort(-1, descending=True).values
+    mass = torch.full((size,), 1.0 / size, dtype=torch.float64)
+    taken = (alpha - (mass.cumsum(0) - mass)).clamp(0.0, 1.0 / size)
+    expected = (ordered * taken).sum(-1) / alpha
+    torch.testing.assert_close(quantile_cvar(points, alpha), expected)
+    zero, equal = torch.zeros_like(points), torch.full_like(points, 1.0 / size)
+    torch.testing.assert_close(quantile_cvar(points, alpha), mixture_cvar(points, zero, equal, alpha), atol=1e-6, rtol=0)

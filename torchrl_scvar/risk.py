@@ -32,6 +32,7 @@ __all__ = [
     "MaxRisk",
     "MixtureCVaR",
     "MonteCarloCVaR",
+    "QuantileCVaR",
     "RiskMeasure",
     "SCVaR",
     "SteeredRisk",
@@ -41,6 +42,7 @@ __all__ = [
     "mixture_cvar",
     "mixture_var",
     "monte_carlo_cvar",
+    "quantile_cvar",
     "scvar",
 ]
 
@@ -205,6 +207,22 @@ def mixture_cvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tens
     return point.squeeze(-1) + (weight * excess).sum(-1) / alpha
 
 
+def quantile_cvar(points: Tensor, alpha: float) -> Tensor:
+    """Exact CVaR at tail probability ``alpha`` of N equal-weight points ``[*batch, N]`` (a quantile critic's law):
+    the Rockafellar-Uryasev form ``v + mean((x - v)+) / alpha`` at ``v`` the sorted point of index
+    ``floor((1 - alpha) N)``, a VaR of the points, detached (the SRCPO repository's formula). The same value as
+    :func:`mixture_cvar` of the points at zero scale, without its root-finder.
+
+    Returns:
+        ``[*batch]``.
+    """
+    check_probability(alpha, "alpha")
+    size = points.shape[-1]
+    index = min(int((1 - alpha) * size), size - 1)
+    value_at_risk = points.detach().sort(-1).values[..., index : index + 1]
+    return (value_at_risk + (points - value_at_risk).clamp(min=0) / alpha).mean(-1)
+
+
 def monte_carlo_cvar(
     loc: Tensor,
     scale: Tensor,
@@ -308,6 +326,16 @@ class MixtureCVaR(_TailMeasure):
 
     def forward(self, loc, scale, weight, alpha=None):
         return mixture_cvar(loc, scale, weight, self._alpha(alpha))
+
+
+class QuantileCVaR(_TailMeasure):
+    """The exact CVaR of equal-weight points, :func:`quantile_cvar`: for a quantile critic (its mixture's scales are
+    zero and its weights equal, and only the points are read)."""
+
+    def forward(self, loc, scale, weight, alpha=None):
+        if alpha is not None:
+            raise ValueError("QuantileCVaR reads one tail level, its own alpha; a per-sample alpha is not supported.")
+        return quantile_cvar(loc, self.alpha)
 
 
 class MonteCarloCVaR(_TailMeasure):

@@ -43,6 +43,7 @@ from torchrl_scvar.risk import (
     MaxRisk,
     MixtureCVaR,
     MonteCarloCVaR,
+    QuantileCVaR,
     RiskMeasure,
     SCVaR,
     SteeredRisk,
@@ -66,7 +67,7 @@ def make_risk(
     excess_over: float | None = None,
 ) -> RiskMeasure:
     """A risk measure by name: one of ``expectation``, ``gaussian_cvar``, ``scvar``, ``mixture_cvar``,
-    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``. ``weight_floor`` and ``excess_over`` are SCVaR's
+    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``, ``quantile_cvar`` (a quantile critic's). ``weight_floor`` and ``excess_over`` are SCVaR's
     (:func:`~torchrl_scvar.risk.scvar`)."""
     check_choice(name, "risk", RISKS)
     if name == "expectation":
@@ -76,6 +77,8 @@ def make_risk(
     check_probability(alpha, "alpha")
     if name == "gaussian_cvar":
         return GaussianCVaR(alpha)
+    if name == "quantile_cvar":
+        return QuantileCVaR(alpha)
     if name == "scvar":
         return SCVaR(alpha, weight_floor=weight_floor, excess_over=excess_over)
     if name == "mixture_cvar":

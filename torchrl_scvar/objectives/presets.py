@@ -65,8 +65,17 @@ __all__ = [
     "check_algorithm",
 ]
 
-RISKS = ("expectation", "gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "ucb", "max_scvar_mixture_cvar")
-TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar")
+RISKS = (
+    "expectation",
+    "gaussian_cvar",
+    "scvar",
+    "mixture_cvar",
+    "mc_cvar",
+    "ucb",
+    "max_scvar_mixture_cvar",
+    "quantile_cvar",
+)
+TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar", "quantile_cvar")
 """The risks with a tail level alpha."""
 ACTOR_RISKS = ("constraint", *RISKS)
 POLICY_STEPS = ("penalty", "cppo", "cvar_cpo", "log_barrier")
@@ -219,7 +228,7 @@ PPO_ALGORITHMS: dict[str, Algorithm] = {
         "remaining budget (b_0 = VaR) as the cost value, PPO-clip on A_r - lambda A_c, lambda and VaR stepped on "
         "the critic's CVaR_alpha - d once per batch",
         "quantile",
-        "mixture_cvar",
+        "quantile_cvar",
         alpha=0.25,
         policy_step="cvar_cpo",
     ),
@@ -227,7 +236,7 @@ PPO_ALGORITHMS: dict[str, Algorithm] = {
         "SDPO (the SRCPO repository's): a quantile cost critic at (s, loc(s), scale(s)), a log-barrier on its mean "
         "CVaR, the CVaR alone where it exceeds d",
         "quantile",
-        "mixture_cvar",
+        "quantile_cvar",
         alpha=0.25,
         policy_step="log_barrier",
     ),
