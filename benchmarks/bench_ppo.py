@@ -1,9 +1,10 @@
-"""Per-update time of GMM-SPPO and the SRCPO repository's baselines (CPPO, CVaR-CPO, SDPO) against PPO-Lag (and
+"""Per-update time of GMM-SPPO and the SRCPO repository's baselines (CPPO, CVaR-CPO, SDAC, SDPO) against PPO-Lag (and
 PPO) on one minibatch and 256x256 networks, measured in one run.
 Goal on 2 CPU cores: GMM-SPPO at most 1.25x PPO-Lag at K = 4. An update is one minibatch step: the loss, backward,
 an Adam step and the cost critic's soft target update. Also measured: ``compute_advantages`` on the whole collected
 batch (GAE, cost GAE and the cost critic's targets, once per batch), and the per-batch total with the recipe's
-epochs and minibatches.
+epochs and minibatches. SDAC's minibatch update regresses its critics only; its policy's trust-region step runs once
+per batch and is counted with ``compute_advantages``.
 
     python -m benchmarks.bench_ppo [--minibatch 64] [--batch 2048] [--epochs 10] [--device cuda]
 """
@@ -15,8 +16,8 @@ from torchrl.data import Bounded
 from torchrl.objectives import SoftUpdate
 
 from benchmarks._timing import describe_machine, paired_ratios, random_transitions
-from torchrl_scvar.modules import make_actor, make_value
-from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss, task_constraint
+from torchrl_scvar.modules import make_actor, make_qvalue, make_value
+from torchrl_scvar.objectives import PPO_ALGORITHMS, ConstraintOptions, make_safe_ppo_loss, task_constraint
 from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3
@@ -33,10 +34,11 @@ def make_ppo_case(
     task = task_constraint("HopperVelocity")
     spec = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
     actor = make_actor(OBSERVATION_DIM, spec, return_log_prob=True)
+    trust_region = PPO_ALGORITHMS[algorithm].policy_step == "trust_region"
     loss = make_safe_ppo_loss(
         algorithm,
         actor,
-        make_value(OBSERVATION_DIM),
+        make_qvalue(OBSERVATION_DIM, ACTION_DIM) if trust_region else make_value(OBSERVATION_DIM),
         observation_dim=OBSERVATION_DIM,
         threshold=task.threshold,
         options=ConstraintOptions(compiled_em=compiled_em, loc_range=task.loc_range, **kwargs),
@@ -56,6 +58,8 @@ def make_ppo_case(
 
     def advantages() -> None:
         loss.compute_advantages(batch)
+        if trust_region:  # SDAC's policy step, once per batch after the epochs
+            loss.after_epochs(batch)
 
     advantages()
     sample = batch[:minibatch]
@@ -95,6 +99,7 @@ def main() -> None:
         "gmm_sppo K=4, compiled EM=False": {"num_components": 4, "compiled_em": False},
         "cppo": {},
         "cvar_cpo": {},
+        "sdac": {},
         "sdpo": {},
     }
     closures = {

@@ -1,4 +1,5 @@
-"""GMM-SPPO and its PPO-family baselines (ppo, ppo_lag, cvar_ppo, cppo, cvar_cpo, sdpo) on environments with costs.
+"""GMM-SPPO and its PPO-family baselines (ppo, ppo_lag, cvar_ppo, cppo, cvar_cpo, sdac, sdpo) on environments with
+costs.
 
     python recipes/ppo_scvar.py                                   # GMM-SPPO on HopperVelocity
     python recipes/ppo_scvar.py algorithm=ppo_lag env=SafetyCarGoal1 loss.dual_signal=episode_cost
@@ -18,7 +19,7 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar.envs import make_env
-from torchrl_scvar.objectives import CPPOLoss, CVaRCPOLoss
+from torchrl_scvar.objectives import CPPOLoss, CVaRCPOLoss, SDACLoss
 from torchrl_scvar.training import Run, exit_on_config_error, exit_with_help_if_asked
 from torchrl_scvar.training.factories import compile_update, make_collector, make_optimizer, make_ppo_loss
 
@@ -63,7 +64,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
             out = update(data[indices])
             run.updates += 1
         else:
-            if isinstance(loss, (CPPOLoss, CVaRCPOLoss)):  # their VaR and lambda step once a batch, after its epochs
+            if isinstance(loss, (CPPOLoss, CVaRCPOLoss, SDACLoss)):  # their once-a-batch step, after the epochs
                 loss.after_epochs(data)
         collector.update_policy_weights_()
         run.log_batch(data, out, None if out is None else loss.diagnostics(data))

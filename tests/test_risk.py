@@ -466,4 +466,6 @@ def test_the_quantile_cvar_is_the_exact_cvar_of_equal_weight_points(size, alpha)
     expected = (ordered * taken).sum(-1) / alpha
     torch.testing.assert_close(quantile_cvar(points, alpha), expected)
     zero, equal = torch.zeros_like(points), torch.full_like(points, 1.0 / size)
-    torch.testing.assert_close(quantile_cvar(points, alpha), mixture_cvar(points, zero, equal, alpha), atol=1e-6, rtol=0)
+    torch.testing.assert_close(
+        quantile_cvar(points, alpha), mixture_cvar(points, zero, equal, alpha), atol=1e-6, rtol=0
+    )

@@ -25,6 +25,7 @@ from torchrl_scvar.objectives.options import ConstraintOptions, TaskConstraint, 
 from torchrl_scvar.objectives.presets import ALGORITHMS, PPO_ALGORITHMS, Algorithm
 from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
+from torchrl_scvar.objectives.sdac import SDACLoss
 from torchrl_scvar.objectives.sdpo import SDPOLoss
 
 __all__ = [
@@ -50,6 +51,7 @@ __all__ = [
     "REGRESSIONS",
     "SafePPOLoss",
     "SafeSACLoss",
+    "SDACLoss",
     "SDPOLoss",
     "StatewiseLagrange",
     "ScalarCostCritic",

@@ -36,6 +36,7 @@ from torchrl_scvar.objectives.presets import (
 )
 from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
+from torchrl_scvar.objectives.sdac import SDACLoss
 from torchrl_scvar.objectives.sdpo import SDPOLoss
 from torchrl_scvar.risk import (
     Expectation,
@@ -67,8 +68,8 @@ def make_risk(
     excess_over: float | None = None,
 ) -> RiskMeasure:
     """A risk measure by name: one of ``expectation``, ``gaussian_cvar``, ``scvar``, ``mixture_cvar``,
-    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``, ``quantile_cvar`` (a quantile critic's). ``weight_floor`` and ``excess_over`` are SCVaR's
-    (:func:`~torchrl_scvar.risk.scvar`)."""
+    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``, ``quantile_cvar`` (a quantile critic's). ``weight_floor`` and
+    ``excess_over`` are SCVaR's (:func:`~torchrl_scvar.risk.scvar`)."""
     check_choice(name, "risk", RISKS)
     if name == "expectation":
         return Expectation()
@@ -294,11 +295,12 @@ def make_safe_ppo_loss(
     cost_limit: float | None = None,
     options: ConstraintOptions | None = None,
     ppo_kwargs: dict | None = None,
-) -> SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss:
+) -> SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss | SDACLoss:
     """The loss of a PPO preset, its value estimator GAE(gamma, gae_lambda): :class:`SafePPOLoss` (``ppo``,
     ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``; the cost critic is over states), :class:`CPPOLoss` (``cppo``) or
     :class:`CVaRCPOLoss` (``cvar_cpo``), whose environment writes ``discounted_episode_cost``, or
-    :class:`SDPOLoss` (``sdpo``; the cost critic reads the state and the policy's ``loc`` and ``scale``).
+    :class:`SDPOLoss` (``sdpo``; the cost critic reads the state and the policy's ``loc`` and ``scale``), or
+    :class:`SDACLoss` (``sdac``; ``value_network`` is then a Q(s, a) network and ``ppo_kwargs`` do not apply).
     ``threshold`` (d) and ``options`` as in :func:`make_safe_sac_loss`; ``dual_signal`` and ``cost_limit`` are
     SafePPOLoss's.
 
@@ -349,6 +351,10 @@ def make_safe_ppo_loss(
             in_keys=("observation", "loc", "scale"),
         )
         loss = SDPOLoss(actor_network, value_network, constraint, **ppo_kwargs or {})
+    elif spec.policy_step == "trust_region":
+        action_dim = actor_network.spec["action"].shape[-1]
+        constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, options=options)
+        return SDACLoss(actor_network, value_network, constraint, gamma=gamma)
     elif spec.policy_step == "cvar_cpo":
         constraint = make_constraint(
             algorithm, observation_dim, threshold, gamma=gamma, options=options, in_keys=("observation",)

@@ -325,8 +325,8 @@ class QuantileCostCritic(CostCritic):
     """A quantile critic of the cost return (QR-DQN, Dabney et al. 2018), as the SRCPO repository's distributional
     baselines (SDAC, SDPO, CVaR-CPO, SRCPO) use: the network writes N values ``"cost_quantiles"`` ``[*batch, N]``,
     the quantiles at :func:`quantile_levels`. As a mixture they are N equal-weight points, so ``quantile_cvar`` (and,
-    slower, ``mixture_cvar``) reads their CVaR (the mean of the upper alpha share of the points) and ``gaussian_cvar`` SDAC's ``mean + std
-    phi(Phi^-1(alpha)) / alpha`` of them.
+    slower, ``mixture_cvar``) reads their CVaR (the mean of the upper alpha share of the points) and
+    ``gaussian_cvar`` SDAC's ``mean + std phi(Phi^-1(alpha)) / alpha`` of them.
 
     Target: ``c + gamma (1 - terminated) theta'_j``, the target network's N quantiles at (s', a') mapped through the
     Bellman operator; loss: :func:`quantile_huber_loss` (``kappa`` 1, QR-DQN's).

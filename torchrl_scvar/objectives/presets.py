@@ -42,10 +42,10 @@ say where it stands.
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
 ``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR), ``gmm_sppo`` (GMM critic,
-SCVaR), and three of the paper's PPO-family baselines as the SRCPO repository implements them, each with its own
+SCVaR), and four of the paper's PPO-family baselines as the SRCPO repository implements them, each with its own
 policy step: ``cppo`` (:mod:`~torchrl_scvar.objectives.cppo`), ``cvar_cpo`` (:mod:`~torchrl_scvar.objectives.cvar_cpo`)
-and ``sdpo`` (:mod:`~torchrl_scvar.objectives.sdpo`), each at the reference's alpha 0.25. SDAC and SRCPO are not
-presets yet
+``sdac`` (:mod:`~torchrl_scvar.objectives.sdac`) and ``sdpo`` (:mod:`~torchrl_scvar.objectives.sdpo`), each at the
+reference's alpha 0.25. SRCPO is not a preset yet
 (:class:`~torchrl_scvar.objectives.QuantileCostCritic` and :mod:`torchrl_scvar.trust_region` are pieces of theirs).
 """
 
@@ -78,7 +78,7 @@ RISKS = (
 TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar", "quantile_cvar")
 """The risks with a tail level alpha."""
 ACTOR_RISKS = ("constraint", *RISKS)
-POLICY_STEPS = ("penalty", "cppo", "cvar_cpo", "log_barrier")
+POLICY_STEPS = ("penalty", "cppo", "cvar_cpo", "log_barrier", "trust_region")
 """What the actor's step may follow: the constraint's own risk, or another measure (:class:`SteeredRisk`)."""
 
 
@@ -100,7 +100,7 @@ class Algorithm:
     policy_step: str = "penalty"
     """How the constraint enters the policy's step (:data:`POLICY_STEPS`): ``"penalty"``, a multiplier times the
     risk (every SAC preset; the PPO recipe's :class:`SafePPOLoss`), ``"cppo"`` (:class:`CPPOLoss`), ``"cvar_cpo"``
-    (:class:`CVaRCPOLoss`) or ``"log_barrier"`` (:class:`SDPOLoss`)."""
+    (:class:`CVaRCPOLoss`), ``"log_barrier"`` (:class:`SDPOLoss`) or ``"trust_region"`` (:class:`SDACLoss`)."""
 
     @property
     def constrained(self) -> bool:
@@ -231,6 +231,15 @@ PPO_ALGORITHMS: dict[str, Algorithm] = {
         "quantile_cvar",
         alpha=0.25,
         policy_step="cvar_cpo",
+    ),
+    "sdac": Algorithm(
+        "SDAC (the SRCPO repository's): Q and quantile cost critics over (s, a), a trust-region step on E[Q(s, "
+        "pi(s))] under the Gaussian CVaR of the pooled quantiles, a recovery step where the ball holds no feasible "
+        "step",
+        "quantile",
+        "gaussian_cvar",
+        alpha=0.25,
+        policy_step="trust_region",
     ),
     "sdpo": Algorithm(
         "SDPO (the SRCPO repository's): a quantile cost critic at (s, loc(s), scale(s)), a log-barrier on its mean "

@@ -217,6 +217,7 @@ CONSTRAINT_KEYS = ("threshold", "optim.lr.cost_critic", "optim.lr.lagrange")
 # The keys of a learned multiplier (SafePPOLoss's), and of a cost critic: CPPO has neither, SDPO no multiplier.
 MULTIPLIER_KEYS = ("loss.dual_signal", "loss.dual", "loss.dual_cap", "loss.dual_warmup", "optim.lr.lagrange")
 CRITIC_KEYS = ("optim.lr.cost_critic", "optim.target_update_tau")
+PPO_CLIP_KEYS = ("loss.clip_epsilon", "loss.entropy_coeff", "loss.critic_coeff", "loss.gae_lambda")
 
 
 def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -> str | None:
@@ -225,6 +226,8 @@ def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -
         return "it has no cost constraint"
     if algorithm.policy_step != "penalty" and key in MULTIPLIER_KEYS + (() if algorithm.cost_critic else CRITIC_KEYS):
         return f"its policy step, {algorithm.policy_step}, learns no multiplier by gradient and no other critic"
+    if algorithm.policy_step == "trust_region" and key in PPO_CLIP_KEYS:
+        return "its policy step is a trust-region step, not PPO's clipped surrogate"
     option = option_keys().get(key)
     if option is None or (name in PPO_ALGORITHMS and key == "loss.dual_signal"):  # SafePPOLoss's own signal
         return None

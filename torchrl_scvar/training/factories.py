@@ -31,6 +31,7 @@ from torchrl_scvar.objectives import (
     CVaRCPOLoss,
     SafePPOLoss,
     SafeSACLoss,
+    SDACLoss,
     SDPOLoss,
     make_safe_ppo_loss,
     make_safe_sac_loss,
@@ -89,16 +90,20 @@ def make_sac_loss(settings: Settings, env: EnvBase) -> tuple[SafeSACLoss, torch.
 
 def make_ppo_loss(
     settings: Settings, env: EnvBase
-) -> tuple[SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss, torch.nn.Module]:
+) -> tuple[SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss | SDACLoss, torch.nn.Module]:
     """The PPO preset's loss (:func:`~torchrl_scvar.objectives.make_safe_ppo_loss`, with its networks, sized for
     ``env``) and the actor that collects data (recording its log-probabilities)."""
     config, loss_config = settings.config, settings.config["loss"]
     observation_dim = env.observation_spec["observation"].shape[-1]
     actor = make_actor(observation_dim, env.action_spec_unbatched, settings.hidden, return_log_prob=True)
+    if PPO_ALGORITHMS[config["algorithm"]].policy_step == "trust_region":  # SDAC's reward critic is Q(s, a)
+        critic = make_qvalue(observation_dim, env.action_spec_unbatched.shape[-1], settings.hidden)
+    else:
+        critic = make_value(observation_dim, settings.hidden)
     loss = make_safe_ppo_loss(
         config["algorithm"],
         actor,
-        make_value(observation_dim, settings.hidden),
+        critic,
         observation_dim=observation_dim,
         threshold=settings.threshold,
         gamma=config["gamma"],
