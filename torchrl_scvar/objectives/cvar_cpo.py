@@ -190,20 +190,13 @@ class CVaRCPOLoss(ConstraintHost, ClipPPOLoss):
         critic_batch.set(("next", keys.cost), torch.where(terminated, cost / (1 - self.constraint.gamma), cost))
         with validation(False):
             target = self.cost_critic_target(critic_batch, self.cost_critic_prediction(tensordict))
-        tensordict.set(
-            keys.cost_target,
-            TensorDict({str(index): part for index, part in enumerate(target)}, batch_size=tensordict.batch_size),
-        )
+        self.store_cost_target(tensordict, target)
         return tensordict
 
     @validation(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = self.tensor_keys
-        if keys.cost_target not in tensordict.keys(include_nested=True):
-            raise KeyError("no cost-critic target in the batch: call loss.compute_advantages(batch) before the epochs.")
+        target = self.stored_cost_target(tensordict)  # first: a KeyError where compute_advantages did not run
         out = super().forward(tensordict)
-        stored = tensordict.get(keys.cost_target)
-        target = tuple(stored.get(str(index)) for index in range(len(stored.keys())))
         prediction = self.cost_critic_prediction(tensordict)
         out.set("loss_cost_critic", self._reduce_loss(self.cost_critic_loss(tensordict, prediction, target)))
         return out

@@ -172,6 +172,19 @@ class ConstraintHost:
                 prediction.detach(), bootstrap, cost, terminated, self.constraint.gamma
             )
 
+    def store_cost_target(self, tensordict: TensorDictBase, target: tuple[Tensor, ...]) -> None:
+        """Keep the cost critic's regression target, fixed once per batch (the PPO recipe's losses), in
+        ``tensordict`` at ``cost_target``, one entry per part."""
+        parts = TensorDict({str(index): part for index, part in enumerate(target)}, batch_size=tensordict.batch_size)
+        tensordict.set(self.tensor_keys.cost_target, parts)
+
+    def stored_cost_target(self, tensordict: TensorDictBase) -> tuple[Tensor, ...]:
+        """The target :meth:`store_cost_target` kept in ``tensordict``; a ``KeyError`` where there is none."""
+        if self.tensor_keys.cost_target not in tensordict.keys(include_nested=True):
+            raise KeyError("no cost-critic target in the batch: call loss.compute_advantages(batch) before the epochs.")
+        stored = tensordict.get(self.tensor_keys.cost_target)
+        return tuple(stored.get(str(index)) for index in range(len(stored.keys())))
+
     def cost_critic_loss(
         self,
         tensordict: TensorDictBase,

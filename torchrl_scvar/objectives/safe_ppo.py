@@ -31,7 +31,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor
@@ -130,10 +130,7 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
             risk = constraint.risk(*constraint.cost_critic.mixture(prediction)).unsqueeze(-1)
             next_risk = self.risk_of(tensordict.get("next")).unsqueeze(-1)
             target = self.cost_critic_target(tensordict, prediction)
-        tensordict.set(
-            self.tensor_keys.cost_target,
-            TensorDict({str(index): part for index, part in enumerate(target)}, batch_size=tensordict.batch_size),
-        )
+        self.store_cost_target(tensordict, target)
         keys = self.tensor_keys
         advantage, _ = generalized_advantage_estimate(
             constraint.gamma,
@@ -178,8 +175,7 @@ class SafePPOLoss(ConstraintHost, ClipPPOLoss):
         # PPO's own terms first, in ClipPPOLoss's order (and random draws): with kappa = 0 they equal ClipPPOLoss's.
         out = super().forward(penalised)
         prediction = self.cost_critic_prediction(tensordict)
-        stored = tensordict.get(self.tensor_keys.cost_target)
-        target = tuple(stored.get(str(index)) for index in range(len(stored.keys())))
+        target = self.stored_cost_target(tensordict)
         with torch.no_grad():
             risk = constraint.risk(*constraint.cost_critic.mixture(prediction.detach()))
         return out.update(

@@ -169,22 +169,16 @@ class SDACLoss(ConstraintHost, LossModule):
         self._check_input_sizes(tensordict)
         with validation(False):
             target = self.cost_critic_target(tensordict, self.cost_critic_prediction(tensordict))
-        tensordict.set(
-            keys.cost_target,
-            TensorDict({str(index): part for index, part in enumerate(target)}, batch_size=tensordict.batch_size),
-        )
+        self.store_cost_target(tensordict, target)
         return tensordict
 
     @validation(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The critics' regressions on the stored targets (minibatches of the epochs)."""
         keys = self.tensor_keys
-        if keys.cost_target not in tensordict.keys(include_nested=True):
-            raise KeyError("no critic targets in the batch: call loss.compute_advantages(batch) before the epochs.")
+        target = self.stored_cost_target(tensordict)  # first: a KeyError where compute_advantages did not run
         value = self._q(tensordict, self.critic_network_params)
         loss_critic = 0.5 * (value - tensordict.get(keys.reward_target)).square().mean()
-        stored = tensordict.get(keys.cost_target)
-        target = tuple(stored.get(str(index)) for index in range(len(stored.keys())))
         prediction = self.cost_critic_prediction(tensordict)
         loss_cost_critic = self._reduce_loss(self.cost_critic_loss(tensordict, prediction, target))
         return TensorDict({"loss_critic": loss_critic, "loss_cost_critic": loss_cost_critic}, [])

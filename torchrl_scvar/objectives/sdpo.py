@@ -147,10 +147,7 @@ class SDPOLoss(ConstraintHost, ClipPPOLoss):
         self._check_input_sizes(tensordict)
         with validation(False):
             target = self.cost_critic_target(tensordict, self.cost_critic_prediction(tensordict))
-        tensordict.set(
-            keys.cost_target,
-            TensorDict({str(index): part for index, part in enumerate(target)}, batch_size=tensordict.batch_size),
-        )
+        self.store_cost_target(tensordict, target)
         return tensordict
 
     def policy_risk(self, tensordict: TensorDictBase) -> Tensor:
@@ -162,9 +159,7 @@ class SDPOLoss(ConstraintHost, ClipPPOLoss):
 
     @validation(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = self.tensor_keys
-        if keys.cost_target not in tensordict.keys(include_nested=True):
-            raise KeyError("no cost-critic target in the batch: call loss.compute_advantages(batch) before the epochs.")
+        target = self.stored_cost_target(tensordict)  # first: a KeyError where compute_advantages did not run
         out = super().forward(tensordict)
         surrogate = out.get("loss_objective") + out.get("loss_entropy", torch.zeros(()))
         risk = self.policy_risk(tensordict)
@@ -172,8 +167,6 @@ class SDPOLoss(ConstraintHost, ClipPPOLoss):
         out.set("loss_objective", loss)
         if "loss_entropy" in out.keys():
             out.set("loss_entropy", out.get("loss_entropy").detach())  # inside loss_objective already
-        stored = tensordict.get(keys.cost_target)
-        target = tuple(stored.get(str(index)) for index in range(len(stored.keys())))
         prediction = self.cost_critic_prediction(tensordict)
         out.set("loss_cost_critic", self._reduce_loss(self.cost_critic_loss(tensordict, prediction, target)))
         out.set("risk", risk.detach())
