@@ -484,20 +484,32 @@ def longer_budget(rows: list[dict], frames: int = 1_000_000) -> list[str]:
     ]
 
 
+# A recipe's training rate (frames/s, one core) until one of its cells finishes: a short cppo run on SafetyCarGoal1.
+FIRST_RATES = {"ppo_scvar": 180.0}
+
+
 def left_to_run(pending: list[str], summaries: list[dict]) -> list[str]:
-    """The grid's cells without a result, per env, with their cost in core-hours at the finished cells' median
-    training rate (each cell runs on one core)."""
-    rates = [s["train_fps"] for s in summaries if s["train_fps"]]
+    """The grid's cells without a result, per env, with their cost in core-hours at their recipe's median training
+    rate over its finished cells (:data:`FIRST_RATES` before one has finished; each cell runs on one core)."""
     cells = {cell.name: cell for cell in GRID.cells}
-    if not rates:
+    finished = {}
+    for summary in summaries:
+        if summary["train_fps"] and summary["cell"] in cells:
+            finished.setdefault(cells[summary["cell"]].recipe, []).append(summary["train_fps"])
+    rates = {**FIRST_RATES, **{recipe: statistics.median(values) for recipe, values in finished.items()}}
+    if not all(cells[name].recipe in rates for name in pending):
         return [f"{len(pending)} cells of the grid have no result: `python -m experiments.paper_runs status`."]
-    rate = statistics.median(rates)
     hours = Counter()
     for name in pending:
-        hours[cells[name].env] += cells[name].frames / rate / 3600
+        hours[cells[name].env] += cells[name].frames / rates[cells[name].recipe] / 3600
+    used = sorted({cells[name].recipe for name in pending})
+    described = "; ".join(
+        f"{recipe} {rates[recipe]:.0f}{'' if recipe in finished else ' (one short run, no cell finished)'}"
+        for recipe in used
+    )
     return [
-        f"Cells of the grid without a result, at the finished cells' median training rate of {rate:.0f} frames/s",
-        "(one core each, two sharing this 2-core machine; envs not run yet are assumed to train as fast):",
+        f"Cells of the grid without a result, at their recipe's median training rate in frames/s ({described}; one",
+        "core each, two sharing this 2-core machine; envs not run yet are assumed to train as fast):",
         "`python -m experiments.paper_runs status` lists them.",
         "",
         "| env | cells left | core-hours (about) |",

@@ -56,8 +56,10 @@ VARIANTS = (
     ("gmm_ssac_measured (ours)", "gmm_ssac_measured", (), None),
     # A CVaR_0.1 read on 10 episodes is their largest cost: one tail sample, so lambda flips with it.
     ("gmm_ssac_measured, 100-episode window", "gmm_ssac_measured", ("loss.dual_window=100",), None),
-    # Its actor's loss divided by 1 + kappa(s) + lambda state by state weighs the decisive (high-kappa) states least.
+    # Without dividing the actor's loss by 1 + kappa(s) + lambda state by state (results/toy_demo_final2: no better).
     ("gmm_ssac_measured, actor loss not divided", "gmm_ssac_measured", ("loss.normalize_actor=false",), None),
+    # The actor steered by its constraint's risk (SCVaR plus its excess, as gmm_ssac_plus), not the mixture CVaR.
+    ("gmm_ssac_measured, steered by SCVaR", "gmm_ssac_measured", ("loss.actor_risk=constraint",), None),
     ("sac_lag", "sac_lag", (), None),
     ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",), None),
     ("gmm_ssac (paper)", "gmm_ssac", (), None),
