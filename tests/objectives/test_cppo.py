@@ -89,14 +89,14 @@ def test_the_policy_sees_the_normalised_penalised_advantage_and_at_lambda_zero_c
         params=reference.critic_network_params.detach(),
         target_params=reference.target_critic_network_params,
     )["advantage"]
-    loss.var.fill_(0.3)
-    loss.lagrange.fill_(2.0)
+    loss.multiplier.var.fill_(0.3)
+    loss.multiplier.lagrange.fill_(2.0)
     batch = loss.compute_advantages(data.clone())
     cost = value_at_episode_end(data["next", "discounted_episode_cost"], data["next", "done"])
     expected = gae - 2.0 * (cost - 0.3).clamp(min=0)
     torch.testing.assert_close(batch["advantage"], (expected - expected.mean()) / (expected.std() + 1e-8))
     torch.testing.assert_close(batch["cost_return"], cost)
-    loss.lagrange.fill_(0.0)
+    loss.multiplier.lagrange.fill_(0.0)
     batch = loss.compute_advantages(data.clone())
     theirs = batch.clone()
     theirs["advantage"] = (gae - gae.mean()) / (gae.std() + 1e-8)
@@ -114,18 +114,18 @@ def test_lambda_rises_while_the_cvar_exceeds_d_and_stays_at_zero_below(threshold
     data = loss.compute_advantages(rollout(loss.actor_network))
     for _ in range(5):
         loss.after_epochs(data)
-    assert loss.risk.item() > 0
-    assert (loss.lagrange.item() > 0) == (direction > 0)
-    assert loss.diagnostics(data)["lambda"] == loss.lagrange
+    assert loss.multiplier.risk.item() > 0
+    assert (loss.multiplier.lagrange.item() > 0) == (direction > 0)
+    assert loss.diagnostics(data)["lambda"] == loss.multiplier.lagrange
 
 
 def test_the_dual_state_is_in_the_state_dict():
     loss = make_loss()
-    loss.lagrange.fill_(3.0)
-    loss.var.fill_(0.7)
+    loss.multiplier.lagrange.fill_(3.0)
+    loss.multiplier.var.fill_(0.7)
     restored = make_loss(seed=1)
     restored.load_state_dict(loss.state_dict())
-    assert (restored.lagrange.item(), restored.var.item()) == (3.0, pytest.approx(0.7))
+    assert (restored.multiplier.lagrange.item(), restored.multiplier.var.item()) == (3.0, pytest.approx(0.7))
 
 
 def test_bad_input_is_rejected():

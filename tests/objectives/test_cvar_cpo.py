@@ -55,8 +55,8 @@ def test_the_shortfall_of_equal_weight_quantiles():
 
 def test_the_policy_sees_a_cost_gae_over_the_shortfall_with_no_per_step_cost():
     loss = make_loss()
-    loss.var.fill_(0.2)
-    loss.lagrange.fill_(1.5)
+    loss.multiplier.var.fill_(0.2)
+    loss.multiplier.lagrange.fill_(1.5)
     data = rollout(loss.actor_network)
     reward_advantage = loss.value_estimator(
         data.clone(), params=loss.critic_network_params.detach(), target_params=loss.target_critic_network_params
@@ -112,8 +112,10 @@ def test_lambda_and_var_step_on_the_critics_quantiles(threshold, rises):
         var_max=100.0,
     )
     loss.after_epochs(data)
-    torch.testing.assert_close(torch.stack([loss.risk, loss.var, loss.lagrange]), torch.stack(expected))
-    assert (loss.lagrange.item() > 0) == rises
+    torch.testing.assert_close(
+        torch.stack([loss.multiplier.risk, loss.multiplier.var, loss.multiplier.lagrange]), torch.stack(expected)
+    )
+    assert (loss.multiplier.lagrange.item() > 0) == rises
 
 
 def test_bad_input_is_rejected():

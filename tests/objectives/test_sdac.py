@@ -57,18 +57,35 @@ def test_the_critics_bootstrap_from_their_targets_at_a_next_action_of_the_policy
     assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
 
 
-@pytest.mark.parametrize("threshold, measure", [(1e6, "objective"), (0.0, "risk")])
+def objective_and_constraint(loss, batch, seed=0):
+    """E[Q(s, a_theta(s))] and SDAC's constraint at the policy's actions, drawn with a fixed noise so that two
+    policies are compared on the same draws."""
+    torch.manual_seed(seed)
+    states = batch.select("observation").copy()
+    with torch.no_grad():
+        with loss.actor_network_params.to_module(loss.actor_network):
+            states["action"] = loss.actor_network.get_dist(states.copy()).rsample()
+        with loss.critic_network_params.to_module(loss.critic_network):
+            objective = loss.critic_network(states.copy())["state_action_value"].mean()
+        with loss.cost_critic_network_params.to_module(loss.cost_critic_network):
+            quantiles = loss.cost_critic_network(states.copy())["cost_quantiles"]
+    return objective.item(), sdac_constraint(quantiles, 0.25).item()
+
+
+@pytest.mark.parametrize("threshold, measure", [(1e6, 0), (0.0, 1)])
 def test_the_trust_region_step_raises_the_objective_when_feasible_and_lowers_the_risk_when_not(threshold, measure):
     loss = make_loss(threshold=threshold)
     data = loss.compute_advantages(rollout(loss.actor_network))
-    seen = []
-    for _ in range(6):
+    batch = data.reshape(-1)
+    for _ in range(3):
+        before = objective_and_constraint(loss, batch)[measure]
         loss.after_epochs(data)
+        after = objective_and_constraint(loss, batch)[measure]
         diagnostics = loss.diagnostics(data)
-        seen.append(diagnostics[measure].item())
         assert diagnostics["kl"].item() <= 1.5 * loss.max_kl  # the quadratic model's ball, up to its error
         assert diagnostics["recovery"].item() == (threshold == 0.0)
-    assert (seen[-1] > seen[0]) if measure == "objective" else (seen[-1] < seen[0])
+        # On the same draws the step moves its target measure by ~1e-3 at KL 1e-3; float rounding is ~1e-7.
+        assert (after - before > 1e-5) if measure == 0 else (before - after > 1e-5)
 
 
 def test_bad_input_is_rejected():

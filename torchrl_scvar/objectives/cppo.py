@@ -14,15 +14,21 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
-from torch import Tensor
+from torch import Tensor, nn
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_scvar._validation import check_nonnegative_number, check_probability
 
-__all__ = ["CPPOLoss", "cppo_dual_step", "value_at_episode_end"]
+__all__ = ["CPPOLoss", "CVaRMultiplier", "batch_normalized", "cppo_dual_step", "value_at_episode_end"]
 
 # The reference's epsilon of its advantage normalisation.
 _NORMALIZATION_EPS = 1e-8
+
+
+def batch_normalized(advantage: Tensor) -> Tensor:
+    """``(A - mean(A)) / (std(A) + 1e-8)`` over the whole batch, as the SRCPO repository normalises its advantages
+    once per batch (not per minibatch)."""
+    return (advantage - advantage.mean()) / (advantage.std() + _NORMALIZATION_EPS)
 
 
 def value_at_episode_end(value: Tensor, done: Tensor) -> Tensor:
@@ -59,6 +65,52 @@ def cppo_dual_step(
     exceed = (costs >= var).to(costs.dtype).mean()
     new_var = (var - var_lr * (alpha - exceed)).clamp(0.0, var_max)
     return cvar, new_var, new_lagrange
+
+
+class CVaRMultiplier(nn.Module):
+    """The state of CPPO's and CVaR-CPO's constraint: VaR, lambda and the last CVaR estimate (``risk``), buffers of
+    the loss that holds it (so checkpointed with it), stepped once per batch by :func:`cppo_dual_step`.
+
+    Args:
+        alpha: the CVaR's tail level; threshold: d.
+        var_lr, lagrange_lr, lagrange_max, var_max: as :func:`cppo_dual_step`'s.
+    """
+
+    def __init__(
+        self, alpha: float, threshold: float, *, var_lr: float, lagrange_lr: float, lagrange_max: float, var_max: float
+    ) -> None:
+        super().__init__()
+        check_probability(alpha, "alpha")
+        check_nonnegative_number(threshold, "threshold")
+        for name, value in (("var_lr", var_lr), ("lagrange_lr", lagrange_lr), ("lagrange_max", lagrange_max)):
+            check_nonnegative_number(value, name)
+        self.alpha, self.threshold, self.var_max = alpha, threshold, var_max
+        self.var_lr, self.lagrange_lr, self.lagrange_max = var_lr, lagrange_lr, lagrange_max
+        self.register_buffer("var", torch.zeros(()))
+        self.register_buffer("lagrange", torch.zeros(()))
+        self.register_buffer("risk", torch.zeros(()))
+
+    @torch.no_grad()
+    def step(self, samples: Tensor) -> None:
+        """:func:`cppo_dual_step` on ``samples`` ``[N]``, in place."""
+        risk, var, lagrange = cppo_dual_step(
+            samples,
+            self.var,
+            self.lagrange,
+            alpha=self.alpha,
+            threshold=self.threshold,
+            var_lr=self.var_lr,
+            lagrange_lr=self.lagrange_lr,
+            lagrange_max=self.lagrange_max,
+            var_max=self.var_max,
+        )
+        self.risk.copy_(risk)
+        self.var.copy_(var)
+        self.lagrange.copy_(lagrange)
+
+    def diagnostics(self) -> TensorDictBase:
+        """lambda, VaR and the last CVaR estimate (``risk``)."""
+        return TensorDict({"lambda": self.lagrange, "var": self.var, "risk": self.risk}, [])
 
 
 class CPPOLoss(ClipPPOLoss):
@@ -119,17 +171,12 @@ class CPPOLoss(ClipPPOLoss):
         lagrange_max: float = 1000.0,
         **kwargs,
     ) -> None:
-        check_nonnegative_number(threshold, "threshold")
-        check_probability(alpha, "alpha")
         check_probability(gamma, "gamma", high_open=True)
-        for name, value in (("var_lr", var_lr), ("lagrange_lr", lagrange_lr), ("lagrange_max", lagrange_max)):
-            check_nonnegative_number(value, name)
+        multiplier = CVaRMultiplier(
+            alpha, threshold, var_lr=var_lr, lagrange_lr=lagrange_lr, lagrange_max=lagrange_max, var_max=1 / (1 - gamma)
+        )
         super().__init__(actor_network, critic_network, **kwargs)
-        self.threshold, self.alpha, self.gamma = threshold, alpha, gamma
-        self.var_lr, self.lagrange_lr, self.lagrange_max = var_lr, lagrange_lr, lagrange_max
-        self.register_buffer("var", torch.zeros(()))
-        self.register_buffer("lagrange", torch.zeros(()))
-        self.register_buffer("risk", torch.zeros(()))
+        self.multiplier = multiplier
 
     @torch.no_grad()
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -148,31 +195,17 @@ class CPPOLoss(ClipPPOLoss):
                 "torchrl_scvar.envs.make_env(..., cost_discount=gamma)."
             )
         cost_return = value_at_episode_end(tensordict.get(nested), tensordict.get(("next", "done")))
-        advantage = tensordict.get(keys.advantage) - self.lagrange * (cost_return - self.var).clamp(min=0)
-        advantage = (advantage - advantage.mean()) / (advantage.std() + _NORMALIZATION_EPS)
-        tensordict.set(keys.advantage, advantage)
+        multiplier = self.multiplier
+        advantage = tensordict.get(keys.advantage) - multiplier.lagrange * (cost_return - multiplier.var).clamp(min=0)
+        tensordict.set(keys.advantage, batch_normalized(advantage))
         tensordict.set(keys.cost_return, cost_return)
         return tensordict
 
-    @torch.no_grad()
     def after_epochs(self, tensordict: TensorDictBase) -> None:
         """CPPO's VaR and lambda step (:func:`cppo_dual_step`) on the batch's episode costs, once its epochs are
         done (a batch cut short is collected again, and steps them then)."""
-        risk, var, lagrange = cppo_dual_step(
-            tensordict.get(self.tensor_keys.cost_return).reshape(-1),
-            self.var,
-            self.lagrange,
-            alpha=self.alpha,
-            threshold=self.threshold,
-            var_lr=self.var_lr,
-            lagrange_lr=self.lagrange_lr,
-            lagrange_max=self.lagrange_max,
-            var_max=1 / (1 - self.gamma),
-        )
-        self.risk.copy_(risk)
-        self.var.copy_(var)
-        self.lagrange.copy_(lagrange)
+        self.multiplier.step(tensordict.get(self.tensor_keys.cost_return).reshape(-1))
 
     def diagnostics(self, tensordict: TensorDictBase) -> TensorDictBase:
         """lambda, VaR and the last CVaR estimate (``risk``) of the episode costs."""
-        return TensorDict({"lambda": self.lagrange, "var": self.var, "risk": self.risk}, [])
+        return self.multiplier.diagnostics()

@@ -13,23 +13,20 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule
 from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import generalized_advantage_estimate
 
-from torchrl_scvar._validation import check_nonnegative_number, validation
+from torchrl_scvar._validation import validation
 from torchrl_scvar.objectives.constraint import CostConstraint
 from torchrl_scvar.objectives.cost_critics import QuantileCostCritic
-from torchrl_scvar.objectives.cppo import cppo_dual_step
+from torchrl_scvar.objectives.cppo import CVaRMultiplier, batch_normalized
 from torchrl_scvar.objectives.host import ConstraintHost
 
 __all__ = ["CVaRCPOLoss", "remaining_budget", "shortfall_value"]
-
-# The reference's epsilon of its advantage normalisation.
-_NORMALIZATION_EPS = 1e-8
 
 
 def remaining_budget(var: Tensor, spent: Tensor, steps: Tensor, gamma: float) -> Tensor:
@@ -119,23 +116,21 @@ class CVaRCPOLoss(ConstraintHost, ClipPPOLoss):
     ) -> None:
         if not isinstance(constraint, CostConstraint) or not isinstance(constraint.cost_critic, QuantileCostCritic):
             raise ValueError("CVaRCPOLoss needs a CostConstraint with a QuantileCostCritic.")
-        for name, value in (("var_lr", var_lr), ("lagrange_lr", lagrange_lr), ("lagrange_max", lagrange_max)):
-            check_nonnegative_number(value, name)
         if not constraint.gamma < 1:
             raise ValueError(f"CVaR-CPO's budget grows by 1 / gamma a step: gamma must be < 1; got {constraint.gamma}.")
         super().__init__(actor_network, critic_network, **kwargs)
-        self.gae_lambda, self.var_lr = gae_lambda, var_lr
-        self.lagrange_lr, self.lagrange_max = lagrange_lr, lagrange_max
+        self.gae_lambda = gae_lambda
         self._register_constraint(constraint)
         if list(self.cost_critic_network.in_keys) != [self.tensor_keys.observation]:
             raise ValueError(f"CVaR-CPO's cost critic is over states; it reads {self.cost_critic_network.in_keys}.")
-        self.register_buffer("var", torch.zeros(()))
-        self.register_buffer("lagrange", torch.zeros(()))
-        self.register_buffer("risk", torch.zeros(()))
-
-    @property
-    def alpha(self) -> float:
-        return self.constraint.risk.alpha
+        self.multiplier = CVaRMultiplier(
+            constraint.risk.alpha,
+            constraint.threshold,
+            var_lr=var_lr,
+            lagrange_lr=lagrange_lr,
+            lagrange_max=lagrange_max,
+            var_max=1 / (1 - constraint.gamma),
+        )
 
     def _constraint_out_keys(self) -> list[str]:
         return ["loss_cost_critic"]
@@ -144,7 +139,7 @@ class CVaRCPOLoss(ConstraintHost, ClipPPOLoss):
         """``V_c(s, b)`` ``[*batch, 1]`` at the tensordict's states and budgets."""
         keys = self.tensor_keys
         budget = remaining_budget(
-            self.var,
+            self.multiplier.var,
             tensordict.get(keys.discounted_episode_cost),
             tensordict.get(keys.episode_steps),
             self.constraint.gamma,
@@ -181,8 +176,8 @@ class CVaRCPOLoss(ConstraintHost, ClipPPOLoss):
             terminated,
             time_dim=tensordict.ndim - 1,
         )
-        advantage = tensordict.get(keys.advantage) - self.lagrange * cost_advantage
-        tensordict.set(keys.advantage, (advantage - advantage.mean()) / (advantage.std() + _NORMALIZATION_EPS))
+        advantage = tensordict.get(keys.advantage) - self.multiplier.lagrange * cost_advantage
+        tensordict.set(keys.advantage, batch_normalized(advantage))
         tensordict.set(keys.cost_advantage, cost_advantage)
         # The reference's cost at a terminal state: as if it were paid at every step after.
         cost = next_tensordict.get(keys.cost)
@@ -206,21 +201,8 @@ class CVaRCPOLoss(ConstraintHost, ClipPPOLoss):
         """The VaR and lambda step of :func:`~torchrl_scvar.objectives.cppo.cppo_dual_step` on the critic's quantiles
         at the batch's states (every quantile of every state one sample), once the batch's epochs are done."""
         output = self._cost_critic_output(tensordict.reshape(-1), self.cost_critic_network_params.detach())
-        risk, var, lagrange = cppo_dual_step(
-            output.get(self.constraint.cost_critic.out_keys[0]).reshape(-1),
-            self.var,
-            self.lagrange,
-            alpha=self.alpha,
-            threshold=self.constraint.threshold,
-            var_lr=self.var_lr,
-            lagrange_lr=self.lagrange_lr,
-            lagrange_max=self.lagrange_max,
-            var_max=1 / (1 - self.constraint.gamma),
-        )
-        self.risk.copy_(risk)
-        self.var.copy_(var)
-        self.lagrange.copy_(lagrange)
+        self.multiplier.step(output.get(self.constraint.cost_critic.out_keys[0]).reshape(-1))
 
     def diagnostics(self, tensordict: TensorDictBase) -> TensorDictBase:
         """lambda, VaR and the last CVaR estimate (``risk``) of the critic's quantiles."""
-        return TensorDict({"lambda": self.lagrange, "var": self.var, "risk": self.risk}, [])
+        return self.multiplier.diagnostics()

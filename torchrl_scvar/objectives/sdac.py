@@ -133,8 +133,7 @@ class SDACLoss(ConstraintHost, LossModule):
             raise ValueError(f"SDAC's cost critic is over (s, a); it reads {self.cost_critic_network.in_keys}.")
         self.gamma, self.max_kl, self.damping, self.cg_iterations = gamma, max_kl, damping, cg_iterations
         self.recovery_margin = constraint.threshold if recovery_margin is None else recovery_margin
-        self._last = {"risk": torch.zeros(()), "objective": torch.zeros(()), "recovery": torch.zeros(())}
-        self._last["kl"] = torch.zeros(())
+        self._last = {key: torch.zeros(()) for key in ("risk", "objective", "recovery", "kl")}
 
     @property
     def out_keys(self) -> list[str]:
@@ -145,9 +144,11 @@ class SDACLoss(ConstraintHost, LossModule):
         return self.constraint.risk.alpha
 
     def _distribution(self, tensordict: TensorDictBase, params: TensorDictBase):
+        """The actor's distribution with ``params`` at the tensordict's states, and those states with its ``loc``
+        and ``scale`` (which ``get_dist`` writes)."""
         states = tensordict.select(self.tensor_keys.observation).copy()
         with params.to_module(self.actor_network):
-            return self.actor_network.get_dist(states), self.actor_network.get_dist_params(states)
+            return self.actor_network.get_dist(states), states
 
     def _q(self, tensordict: TensorDictBase, params: TensorDictBase) -> Tensor:
         with params.to_module(self.critic_network):
@@ -188,9 +189,8 @@ class SDACLoss(ConstraintHost, LossModule):
         batch = tensordict.reshape(-1)
         params = self.actor_network_params
         leaves = list(params.values(True, True))
-        with torch.no_grad():
-            _, old = self._distribution(batch, params.detach())
         distribution, current = self._distribution(batch, params)
+        old = current.detach()
         states = batch.select(self.tensor_keys.observation).copy()
         states.set(self.tensor_keys.action, distribution.rsample())
         objective = self._q(states, self.critic_network_params.detach()).mean()

@@ -20,11 +20,12 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl_scvar._validation import validation
 from torchrl_scvar.objectives.constraint import CostConstraint
 from torchrl_scvar.objectives.cost_critics import QuantileCostCritic
+from torchrl_scvar.objectives.cppo import batch_normalized
 from torchrl_scvar.objectives.host import ConstraintHost
 
 __all__ = ["SDPOLoss", "sdpo_actor_loss"]
 
-# The reference's epsilon inside its log-barrier and its advantage normalisation.
+# The reference's epsilon inside its log-barrier.
 _EPS = 1e-8
 
 
@@ -140,7 +141,7 @@ class SDPOLoss(ConstraintHost, ClipPPOLoss):
         )
         keys = self.tensor_keys
         advantage = tensordict.get(keys.advantage)
-        tensordict.set(keys.advantage, (advantage - advantage.mean()) / (advantage.std() + _EPS))
+        tensordict.set(keys.advantage, batch_normalized(advantage))
         actor_params = self.actor_network_params.detach()
         for part in (tensordict, tensordict.get("next")):
             part.update(self._policy_parameters(part, actor_params).select(keys.loc, keys.scale))
