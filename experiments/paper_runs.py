@@ -686,7 +686,7 @@ def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], o
                 fmt="o",
                 color=colour,
                 capsize=3,
-                label=f"{label} ({len(values['test_cost'])} seeds)",
+                label=f"{label} ({len(values['test_cost'])} seed{'s' if len(values['test_cost']) > 1 else ''})",
             )
         axis.axvline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         axis.set_xscale("symlog", linthresh=max(limit, 1.0))
