@@ -101,3 +101,12 @@ def test_bad_input_is_rejected():
         SDACLoss(loss.actor_network, make_qvalue(16, 1, (16,)), loss.constraint, max_kl=0.0)
     with pytest.raises(KeyError, match="compute_advantages"):
         loss(rollout(loss.actor_network).reshape(-1))
+    with pytest.raises(ValueError, match="ppo_kwargs \\['clip_epsilon'\\] do not apply"):
+        make_safe_ppo_loss(
+            "sdac",
+            loss.actor_network,
+            make_qvalue(16, 1, (16,)),
+            observation_dim=16,
+            threshold=0.5,
+            ppo_kwargs={"clip_epsilon": 0.1},
+        )

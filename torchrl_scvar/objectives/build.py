@@ -352,6 +352,11 @@ def make_safe_ppo_loss(
         )
         loss = SDPOLoss(actor_network, value_network, constraint, **ppo_kwargs or {})
     elif spec.policy_step == "trust_region":
+        if ppo_kwargs:
+            raise ValueError(
+                f"{algorithm!r} takes a trust-region step, not PPO's clipped surrogate: ppo_kwargs "
+                f"{sorted(ppo_kwargs)} do not apply."
+            )
         action_dim = actor_network.spec["action"].shape[-1]
         constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, options=options)
         return SDACLoss(actor_network, value_network, constraint, gamma=gamma)

@@ -96,10 +96,17 @@ def make_ppo_loss(
     config, loss_config = settings.config, settings.config["loss"]
     observation_dim = env.observation_spec["observation"].shape[-1]
     actor = make_actor(observation_dim, env.action_spec_unbatched, settings.hidden, return_log_prob=True)
-    if PPO_ALGORITHMS[config["algorithm"]].policy_step == "trust_region":  # SDAC's reward critic is Q(s, a)
+    trust_region = PPO_ALGORITHMS[config["algorithm"]].policy_step == "trust_region"
+    if trust_region:  # SDAC's reward critic is Q(s, a), and its policy step not PPO's surrogate
         critic = make_qvalue(observation_dim, env.action_spec_unbatched.shape[-1], settings.hidden)
     else:
         critic = make_value(observation_dim, settings.hidden)
+    surrogate = {
+        "clip_epsilon": loss_config["clip_epsilon"],
+        "entropy_coeff": loss_config["entropy_coeff"],
+        "critic_coeff": loss_config["critic_coeff"],
+        "loss_critic_type": "l2",
+    }
     loss = make_safe_ppo_loss(
         config["algorithm"],
         actor,
@@ -111,12 +118,7 @@ def make_ppo_loss(
         dual_signal=loss_config["dual_signal"],
         cost_limit=settings.cost_limit,
         options=settings.constraint,
-        ppo_kwargs={
-            "clip_epsilon": loss_config["clip_epsilon"],
-            "entropy_coeff": loss_config["entropy_coeff"],
-            "critic_coeff": loss_config["critic_coeff"],
-            "loss_critic_type": "l2",
-        },
+        ppo_kwargs=None if trust_region else surrogate,
     )
     return loss, actor
 
