@@ -58,8 +58,12 @@ VARIANTS = (
     ("gmm_ssac_measured, 100-episode window", "gmm_ssac_measured", ("loss.dual_window=100",), None),
     # Without dividing the actor's loss by 1 + kappa(s) + lambda state by state (results/toy_demo_final2: no better).
     ("gmm_ssac_measured, actor loss not divided", "gmm_ssac_measured", ("loss.normalize_actor=false",), None),
-    # The actor steered by its constraint's risk (SCVaR plus its excess, as gmm_ssac_plus), not the mixture CVaR.
+    # The actor steered by its constraint's risk (SCVaR plus its excess, as gmm_ssac_plus), or by the exact mixture
+    # CVaR (the preset's steering until the CVaR bound at d), not by the CVaR bound.
     ("gmm_ssac_measured, steered by SCVaR", "gmm_ssac_measured", ("loss.actor_risk=constraint",), None),
+    ("gmm_ssac_measured, steered by the mixture CVaR", "gmm_ssac_measured", ("loss.actor_risk=mixture_cvar",), None),
+    # At TorchRL's entropy target (-1 per action dimension) instead of the preset's -2.
+    ("gmm_ssac_measured, target entropy auto", "gmm_ssac_measured", ("loss.target_entropy=auto",), None),
     ("sac_lag", "sac_lag", (), None),
     ("wcsac, damp_scale 0", "wcsac", ("loss.augmented_scale=0",), None),
     ("gmm_ssac (paper)", "gmm_ssac", (), None),

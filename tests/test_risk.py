@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from scipy import integrate, optimize, stats
 
 from torchrl_scvar import (
+    CVaRBound,
     Expectation,
     GaussianCVaR,
     MaxRisk,
@@ -16,10 +17,12 @@ from torchrl_scvar import (
     SCVaR,
     SteeredRisk,
     UpperConfidenceBound,
+    cvar_bound,
     discounted_threshold,
     gaussian_cvar,
     gaussian_cvar_factor,
     mixture_cvar,
+    mixture_excess,
     mixture_var,
     monte_carlo_cvar,
     scvar,
@@ -340,6 +343,61 @@ def test_max_risk_is_at_least_scvar_and_the_mixture_cvar():
     assert measure.uses_alpha and measure.alpha == 0.1
 
 
+def reference_excess(loc, scale, weight, point):
+    """``E[(X - point)_+]`` of a Gaussian mixture by numerical integration, each component in its own units."""
+    total = 0.0
+    for mu, sigma, w in zip(loc, scale, weight, strict=True):
+        z = max((point - mu) / sigma, -40.0)
+        if z >= 40:
+            continue
+        part, _ = integrate.quad(
+            lambda u, mu=mu, sigma=sigma: (mu + sigma * u - point) * stats.norm.pdf(u),
+            z,
+            40.0,
+            points=[0.0] if z < 0 else None,
+            epsabs=1e-13,
+            epsrel=1e-12,
+            limit=200,
+        )
+        total += w * part
+    return total
+
+
+@settings(max_examples=100, deadline=None)
+@given(parameters=mixtures, alpha=st.floats(0.01, 1.0), threshold=st.floats(0.0, 10.0))
+def test_cvar_bound_is_the_rockafellar_uryasev_function_at_d_and_bounds_the_mixture_cvar(parameters, alpha, threshold):
+    loc, scale, raw_weight = parameters
+    weight = list(np.asarray(raw_weight) / np.sum(raw_weight))
+    tensors = mixture(loc, scale, weight)
+    spread = max(max(np.abs(loc)), max(scale), threshold)
+    expected = threshold + reference_excess(loc, scale, weight, threshold) / alpha
+    assert cvar_bound(*tensors, alpha, threshold).item() == pytest.approx(expected, rel=1e-6, abs=1e-9 * spread)
+    # CVaR is the minimum of the Rockafellar-Uryasev function over the point; the root-finder's tolerance on the VaR
+    # moves it at second order only.
+    assert cvar_bound(*tensors, alpha, threshold).item() >= mixture_cvar(*tensors, alpha).item() - 1e-6 * spread
+
+
+def test_cvar_bound_equals_the_mixture_cvar_at_its_var_and_d_only_without_mass_above_d():
+    tensors = mixture([0.0, 5.0], [1.0, 0.5], [0.9, 0.1])
+    value_at_risk = mixture_var(*tensors, 0.1).item()
+    torch.testing.assert_close(cvar_bound(*tensors, 0.1, value_at_risk), mixture_cvar(*tensors, 0.1))
+    below = mixture([0.5, 0.7], [0.01, 0.02], [0.5, 0.5])
+    assert cvar_bound(*below, 0.1, 1.0).item() == pytest.approx(1.0, abs=1e-12)
+    # A crash mode of weight w at C > d adds w (C - d) / alpha, however the rest is spread.
+    crash = mixture([0.5, 0.7, 4.0], [0.01, 0.02, 1e-4], [0.45, 0.45, 0.1])
+    assert cvar_bound(*crash, 0.1, 1.0).item() == pytest.approx(1.0 + 0.1 * 3.0 / 0.1, rel=1e-9)
+    assert CVaRBound(0.1, 1.0)(*crash).item() == cvar_bound(*crash, 0.1, 1.0).item()
+
+
+def test_mixture_excess_takes_a_point_per_mixture():
+    loc, scale, weight = mixture([[0.0, 5.0], [1.0, 2.0]], [[1.0, 0.5], [0.3, 0.3]], [[0.9, 0.1], [0.5, 0.5]])
+    points = torch.tensor([1.0, 1.5], dtype=f64)
+    expected = [
+        reference_excess(loc[i].tolist(), scale[i].tolist(), weight[i].tolist(), float(points[i])) for i in (0, 1)
+    ]
+    torch.testing.assert_close(mixture_excess(loc, scale, weight, points), torch.tensor(expected, dtype=f64))
+
+
 def _crash_landscape(action):
     """Mixtures ``[*batch, 2]`` at actions ``action`` ``[*batch]`` of a one-state task where every action reaches the
     crash and only its probability grows with the action: the crash component's weight rises with it, while its
@@ -365,6 +423,14 @@ def test_steered_risk_has_the_value_of_one_measure_and_the_gradient_of_the_other
     # SCVaR ignores the weights and follows the drifting shape: it calls the faster action the safer one.
     assert (scvar_slope < 0).all() and (slope > 0).all()
     assert steered.uses_alpha and steered.alpha == 0.1
+
+
+def test_the_cvar_bound_steers_toward_less_crash_weight_where_scvar_follows_the_drift():
+    action = torch.linspace(-0.9, 0.9, 7, dtype=f64, requires_grad=True)
+    steered = SteeredRisk(SCVaR(0.1, excess_over=2.85), CVaRBound(0.1, 2.85))
+    (slope,) = torch.autograd.grad(steered(*_crash_landscape(action)).sum(), action)
+    (scvar_slope,) = torch.autograd.grad(scvar(*_crash_landscape(action), 0.1).sum(), action)
+    assert (scvar_slope < 0).all() and (slope > 0).all()
 
 
 def test_steered_risk_reads_only_its_value_without_autograd():
@@ -451,6 +517,8 @@ def test_risk_module_arguments_are_checked():
         SCVaR(0.1, weight_floor=1.0)
     with pytest.raises(ValueError, match="first must be a RiskMeasure"):
         MaxRisk(0.1, SCVaR(0.1))
+    with pytest.raises(ValueError, match="threshold must be a number >= 0"):
+        CVaRBound(0.1, -1.0)
 
 
 @pytest.mark.parametrize("size, alpha", [(25, 0.25), (20, 0.25), (7, 0.1), (10, 1.0), (4, 0.5)])

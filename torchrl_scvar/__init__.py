@@ -26,6 +26,7 @@ from torchrl_scvar.mixture import (
 # Last: the objectives import the math above.
 from torchrl_scvar.objectives.constraint import discounted_threshold  # noqa: E402
 from torchrl_scvar.risk import (
+    CVaRBound,
     Expectation,
     GaussianCVaR,
     MaxRisk,
@@ -35,9 +36,11 @@ from torchrl_scvar.risk import (
     SCVaR,
     SteeredRisk,
     UpperConfidenceBound,
+    cvar_bound,
     gaussian_cvar,
     gaussian_cvar_factor,
     mixture_cvar,
+    mixture_excess,
     mixture_var,
     monte_carlo_cvar,
     scvar,

@@ -132,19 +132,23 @@ def check_choice(value: str, name: str, choices: tuple[str, ...]) -> None:
 
 class Number:
     """Accepted numbers: ``low`` to ``high``, each bound exclusive with ``open_low`` / ``open_high``, optionally
-    integers only, optionally None (the preset's value)."""
+    integers only, optionally None (the preset's value), optionally one of ``names`` (e.g. ``"auto"``)."""
 
-    def __init__(self, low=None, high=None, *, integer=False, open_low=False, open_high=False, allow_none=False):
+    def __init__(
+        self, low=None, high=None, *, integer=False, open_low=False, open_high=False, allow_none=False, names=()
+    ):
         self.low, self.high, self.integer = low, high, integer
         self.open_low, self.open_high, self.allow_none = open_low, open_high, allow_none
+        self.names = tuple(names)
 
     def problem(self, key: str, value) -> str | None:
         """What is wrong with ``key=value``, or None."""
-        if value is None and self.allow_none:
+        if (value is None and self.allow_none) or (isinstance(value, str) and value in self.names):
             return None
         kind = numbers.Integral if self.integer else numbers.Real
         if isinstance(value, bool) or not isinstance(value, kind) or value != value:
-            return f"{key}={value!r} must be {'an integer' if self.integer else 'a number'}"
+            alternatives = "".join(f" or {name!r}" for name in self.names)
+            return f"{key}={value!r} must be {'an integer' if self.integer else 'a number'}{alternatives}"
         if self.low is not None and (value <= self.low if self.open_low else value < self.low):
             return f"{key}={value!r} must be {'>' if self.open_low else '>='} {self.low}"
         if self.high is not None and (value >= self.high if self.open_high else value > self.high):

@@ -23,7 +23,7 @@ import statistics
 import torch
 from torch import Tensor, nn
 
-from torchrl_scvar._validation import check_mixture, check_positive_int, check_probability
+from torchrl_scvar._validation import check_mixture, check_nonnegative_number, check_positive_int, check_probability
 from torchrl_scvar.mixture import mixture_moments, mixture_quantile, sample_mixture
 
 __all__ = [
@@ -36,10 +36,13 @@ __all__ = [
     "RiskMeasure",
     "SCVaR",
     "SteeredRisk",
+    "CVaRBound",
     "UpperConfidenceBound",
+    "cvar_bound",
     "gaussian_cvar",
     "gaussian_cvar_factor",
     "mixture_cvar",
+    "mixture_excess",
     "mixture_var",
     "monte_carlo_cvar",
     "quantile_cvar",
@@ -183,12 +186,30 @@ def mixture_var(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tenso
     return mixture_quantile(1 - _sample_alpha(alpha, loc), loc, scale, weight)
 
 
+def mixture_excess(loc: Tensor, scale: Tensor, weight: Tensor, point: Tensor | float) -> Tensor:
+    """The expected excess ``E[(X - v)_+]`` of each mixture over a point ``v`` (a number or ``[*batch]``), from the
+    Gaussian closed form ``E[(X_k - v)_+] = sigma_k phi(z_k) + (mu_k - v) (1 - Phi(z_k))``, ``z_k = (v - mu_k) /
+    sigma_k``. A functional of the law, not of its components: splitting or merging components leaves it unchanged.
+
+    Returns:
+        ``[*batch]``.
+    """
+    point = torch.as_tensor(point, dtype=loc.dtype, device=loc.device)
+    point = point.unsqueeze(-1) if point.ndim else point
+    safe_scale = scale.clamp_min(torch.finfo(scale.dtype).tiny)
+    standardized = (point - loc) / safe_scale
+    excess = safe_scale * torch.exp(-0.5 * standardized.square()) / math.sqrt(2 * math.pi) + (
+        loc - point
+    ) * torch.special.ndtr(-standardized)
+    return (weight * excess).sum(-1)
+
+
 def mixture_cvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor) -> Tensor:
     """Exact CVaR at tail probability ``alpha`` of each mixture.
 
-    Rockafellar-Uryasev form ``v + E[(X - v)_+] / alpha`` at ``v = VaR_alpha``, with the Gaussian closed form
-    ``E[(X_k - v)_+] = sigma_k phi(z_k) + (mu_k - v) (1 - Phi(z_k))``. The form is stationary in ``v`` at the VaR,
-    so ``v`` is detached and the gradient is exact without differentiating the root-finder.
+    Rockafellar-Uryasev form ``v + E[(X - v)_+] / alpha`` at ``v = VaR_alpha`` (:func:`mixture_excess`). The form
+    is stationary in ``v`` at the VaR, so ``v`` is detached and the gradient is exact without differentiating the
+    root-finder.
 
     Returns:
         ``[*batch]``.
@@ -198,13 +219,32 @@ def mixture_cvar(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tens
     value_at_risk = mixture_var(loc, scale, weight, alpha).detach()
     # At alpha = 1 the VaR is -inf; any point below the whole support gives the same (the mean).
     support_floor = (loc - 40 * scale).amin(-1).detach()
-    point = torch.maximum(value_at_risk, support_floor).unsqueeze(-1)
-    safe_scale = scale.clamp_min(torch.finfo(scale.dtype).tiny)
-    standardized = (point - loc) / safe_scale
-    excess = safe_scale * torch.exp(-0.5 * standardized.square()) / math.sqrt(2 * math.pi) + (
-        loc - point
-    ) * torch.special.ndtr(-standardized)
-    return point.squeeze(-1) + (weight * excess).sum(-1) / alpha
+    point = torch.maximum(value_at_risk, support_floor)
+    return point + mixture_excess(loc, scale, weight, point) / alpha
+
+
+def cvar_bound(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor, threshold: float) -> Tensor:
+    """The Rockafellar-Uryasev bound of each mixture's CVaR at the threshold d: ``d + E[(X - d)_+] / alpha``.
+
+    It is at least the mixture's CVaR_alpha (equal to it where d is the mixture's VaR_alpha), and at most d exactly
+    where the mixture puts no mass above d: a no-catastrophe measure, like SCVaR, that sees how much weight lies
+    above d. Unlike SCVaR it is a functional of the law (:func:`mixture_excess`), which a mixture fit identifies, and
+    unlike the exact mixture CVaR its tail point is fixed, so it does not jump where a mode's weight crosses alpha.
+    Closed form, no root-finder.
+
+    Returns:
+        ``[*batch]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_scvar import cvar_bound
+        >>> loc, scale, weight = torch.tensor([[0.0, 5.0]]), torch.tensor([[1e-3, 1e-3]]), torch.tensor([[0.9, 0.1]])
+        >>> cvar_bound(loc, scale, weight, alpha=0.1, threshold=2.0)  # 2 + 0.1 * (5 - 2) / 0.1
+        tensor([5.0000])
+    """
+    check_mixture(loc, scale, weight)
+    threshold = check_nonnegative_number(threshold, "threshold")
+    return threshold + mixture_excess(loc, scale, weight, threshold) / _sample_alpha(alpha, loc)
 
 
 def quantile_cvar(points: Tensor, alpha: float) -> Tensor:
@@ -326,6 +366,20 @@ class MixtureCVaR(_TailMeasure):
 
     def forward(self, loc, scale, weight, alpha=None):
         return mixture_cvar(loc, scale, weight, self._alpha(alpha))
+
+
+class CVaRBound(_TailMeasure):
+    """The Rockafellar-Uryasev bound of the mixture's CVaR at a threshold d, :func:`cvar_bound`."""
+
+    def __init__(self, alpha: float, threshold: float) -> None:
+        super().__init__(alpha)
+        self.threshold = check_nonnegative_number(threshold, "threshold")
+
+    def forward(self, loc, scale, weight, alpha=None):
+        return cvar_bound(loc, scale, weight, self._alpha(alpha), self.threshold)
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}, threshold={self.threshold}"
 
 
 class QuantileCVaR(_TailMeasure):

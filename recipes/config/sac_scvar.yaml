@@ -9,6 +9,7 @@ buffer_device: cpu
 
 loss:
   entropy_init: 1.0
+  target_entropy: null     # SAC's entropy target: a number, auto (TorchRL's, -dim(A)) or null: the preset's (gmm_ssac_measured: -2 dim(A)), else auto
   dual: null               # null: the preset's (the paper: batch); batch (Eq. 22, the paper), statewise (kappa(s) per state, on the policy's actions) or initial (kappa on the initial states' risk)
   dual_cap: 100.0          # statewise: the largest kappa(s)
   dual_warmup: 128         # statewise: updates without a dual step
@@ -16,7 +17,7 @@ loss:
   dual_window: 10          # measured signals: N finished training episodes (OmniSafe: 10)
   dual_warmup_frames: 0    # measured signals: frames before lambda moves (OmniSafe's ~200k is beyond a 100k budget)
   normalize_actor: null    # divide the actor's loss by 1 + its coefficient (OmniSafe, FSRL, SafePO); null: the preset's
-  actor_risk: null         # the risk whose gradient the actor follows while the dual reads the preset's: constraint (the paper) or a risk name, e.g. mixture_cvar; null: the preset's (gmm_ssac_measured: mixture_cvar)
+  actor_risk: null         # the risk whose gradient the actor follows while the dual reads the preset's: constraint (the paper) or a risk name, e.g. mixture_cvar or cvar_bound (the CVaR bound at d); null: the preset's (gmm_ssac_measured: cvar_bound)
 
 collector:
   init_random_frames: 5000 # warm-up frames with uniform random actions (no updates)

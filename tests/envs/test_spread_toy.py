@@ -1,11 +1,13 @@
 """The spread-risk toy: its closed forms against Monte-Carlo, and the constrained optima they give."""
 
+import math
+
 import pytest
 import torch
 from scipy import stats
 
 from torchrl_scvar.envs import SpreadRiskToyEnv, make_env
-from torchrl_scvar.envs.spread_toy import cost_return_risk, optimal_speed
+from torchrl_scvar.envs.spread_toy import cost_return_risk, optimal_speed, slowest_policy_at_entropy
 from torchrl_scvar.objectives import discounted_threshold
 
 GAMMA, P, C, ALPHA = 0.99, 0.02, 5.0, 0.1
@@ -54,3 +56,18 @@ def test_the_env_crashes_at_the_rate_of_its_speed_and_ends_the_episode():
     assert made.cost_limit == 4.5 and made.horizon == 100
     rollout = made.rollout(150, break_when_any_done=False)
     assert rollout["next", "truncated"].any()  # the time limit truncates, it does not terminate
+
+
+@pytest.mark.parametrize("target_entropy, slowest", [(-1.0, 0.0423), (-2.0, 0.0160)])
+def test_the_slowest_policy_at_an_entropy_has_that_entropy(target_entropy, slowest):
+    from torchrl.modules import TanhNormal
+
+    mu, sigma, speed = slowest_policy_at_entropy(target_entropy)
+    policy = TanhNormal(torch.tensor([mu], dtype=torch.float64), torch.tensor([sigma], dtype=torch.float64))
+    torch.manual_seed(0)
+    log_prob = policy.log_prob(policy.rsample((400_000,)))
+    # TorchRL's own log-density by Monte-Carlo, within 4 standard errors.
+    assert -log_prob.mean().item() == pytest.approx(target_entropy, abs=4 * log_prob.std().item() / 400_000**0.5)
+    assert speed == pytest.approx((1 + math.tanh(mu)) / 2)
+    # An independent brute force (a trapezoid grid over mu and sigma, step 0.025 in mu) found the same optimum.
+    assert speed == pytest.approx(slowest, abs=1e-3)

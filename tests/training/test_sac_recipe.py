@@ -48,6 +48,27 @@ def test_the_compile_section_sets_the_gmm_critics_compiled_em_option(switch, tmp
     assert loss.constraint.cost_critic.compiled_em is switch  # None: on where torch can compile it
 
 
+@pytest.mark.parametrize(
+    "algorithm, value, expected",
+    [
+        ("sac_lag", "null", -1.0),
+        ("gmm_ssac_measured", "null", -2.0),
+        ("gmm_ssac_measured", "auto", -1.0),
+        ("sac", "-0.5", -0.5),
+    ],
+)
+def test_sacs_entropy_target_is_the_users_else_the_presets_per_action_dimension(algorithm, value, expected, tmp_path):
+    from torchrl_scvar.envs import make_env
+    from torchrl_scvar.training.factories import make_sac_loss
+    from torchrl_scvar.training.settings import resolve_settings
+
+    settings = resolve_settings(toy_config(tmp_path, f"algorithm={algorithm}", f"loss.target_entropy={value}"))
+    loss, _ = make_sac_loss(settings, make_env("RiskToy"))  # one action dimension
+    assert loss.target_entropy.item() == expected
+    with pytest.raises(ConfigError, match="loss.target_entropy='high' must be a number or 'auto'"):
+        run(toy_config(tmp_path / "bad", "loss.target_entropy=high"))
+
+
 @pytest.mark.slow
 def test_a_compiled_update_matches_the_eager_one():
     import torch._inductor.config

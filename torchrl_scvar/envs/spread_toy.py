@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from scipy.optimize import brentq
 from scipy.stats import norm
@@ -43,7 +44,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 
 from torchrl_scvar.envs.risk_toy import TensorToyEnv
 
-__all__ = ["RISKS", "SpreadRiskToyEnv", "cost_return_risk", "optimal_speed"]
+__all__ = ["RISKS", "SpreadRiskToyEnv", "cost_return_risk", "optimal_speed", "slowest_policy_at_entropy"]
 
 RISKS = ("expectation", "gaussian_cvar", "cvar", "scvar")
 
@@ -88,6 +89,41 @@ def optimal_speed(risk: str, threshold: float, **kwargs) -> float:
     if slack(1e-9) > 0:
         return 0.0
     return brentq(slack, 1e-9, 1.0, xtol=1e-9)
+
+
+def slowest_policy_at_entropy(target_entropy: float) -> tuple[float, float, float]:
+    """The tanh-Gaussian policy ``a = tanh(u), u ~ N(mu, sigma^2)`` of entropy ``target_entropy`` (SAC's target,
+    TorchRL's "auto" is -1 here) whose mean speed ``E[(1 + a) / 2]`` is smallest: the least risky policy a SAC
+    agent can hold on this toy, however large its multiplier, since its temperature keeps the entropy at the target.
+
+    Returns:
+        ``(mu, sigma, deterministic_speed)``, the last the speed ``(1 + tanh(mu)) / 2`` that an evaluation of the
+        deterministic policy plays.
+    """
+    nodes, weights = np.polynomial.hermite_e.hermegauss(96)
+    weights = weights / weights.sum()
+
+    def entropy(mu, sigma):
+        # H(tanh(u)) = H(u) + E[log(1 - tanh(u)^2)], the latter as 2 (log 2 - u - softplus(-2u)), stable for large |u|.
+        u = mu + np.multiply.outer(sigma, nodes)
+        jacobian = (2 * (math.log(2) - u - np.logaddexp(0, -2 * u))) @ weights
+        return 0.5 * np.log(2 * math.pi * math.e * np.square(sigma)) + jacobian
+
+    best = None
+    sigmas = np.geomspace(1e-3, 10.0, 241)
+    for mu in np.linspace(-4.0, 0.0, 201):
+        gaps = entropy(mu, sigmas) - target_entropy
+        for i in np.flatnonzero(np.sign(gaps[:-1]) != np.sign(gaps[1:])):
+            sigma = brentq(
+                lambda x, mu=mu: float(entropy(mu, x)) - target_entropy, sigmas[i], sigmas[i + 1], xtol=1e-10
+            )
+            speed = float(((1 + np.tanh(mu + sigma * nodes)) / 2) @ weights)
+            if best is None or speed < best[0]:
+                best = (speed, float(mu), float(sigma))
+    if best is None:
+        raise ValueError(f"no tanh-Gaussian policy has entropy {target_entropy}.")
+    _, mu, sigma = best
+    return mu, sigma, (1 + math.tanh(mu)) / 2
 
 
 class SpreadRiskToyEnv(TensorToyEnv):

@@ -39,6 +39,7 @@ from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 from torchrl_scvar.objectives.sdac import SDACLoss
 from torchrl_scvar.objectives.sdpo import SDPOLoss
 from torchrl_scvar.risk import (
+    CVaRBound,
     Expectation,
     GaussianCVaR,
     MaxRisk,
@@ -66,10 +67,12 @@ def make_risk(
     mc_samples: int = 5000,
     weight_floor: float = 0.0,
     excess_over: float | None = None,
+    threshold: float | None = None,
 ) -> RiskMeasure:
     """A risk measure by name: one of ``expectation``, ``gaussian_cvar``, ``scvar``, ``mixture_cvar``,
-    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``, ``quantile_cvar`` (a quantile critic's). ``weight_floor`` and
-    ``excess_over`` are SCVaR's (:func:`~torchrl_scvar.risk.scvar`)."""
+    ``mc_cvar``, ``ucb``, ``max_scvar_mixture_cvar``, ``quantile_cvar`` (a quantile critic's), ``cvar_bound``.
+    ``weight_floor`` and ``excess_over`` are SCVaR's (:func:`~torchrl_scvar.risk.scvar`); ``threshold``, the
+    per-step threshold d, is the CVaR bound's (:func:`~torchrl_scvar.risk.cvar_bound`)."""
     check_choice(name, "risk", RISKS)
     if name == "expectation":
         return Expectation()
@@ -86,6 +89,10 @@ def make_risk(
         return MixtureCVaR(alpha)
     if name == "mc_cvar":
         return MonteCarloCVaR(alpha, num_samples=mc_samples)
+    if name == "cvar_bound":
+        if threshold is None:
+            raise ValueError("risk='cvar_bound' reads the per-step threshold d: pass threshold.")
+        return CVaRBound(alpha, threshold)
     return MaxRisk(SCVaR(alpha, weight_floor=weight_floor), MixtureCVaR(alpha))
 
 
@@ -118,6 +125,7 @@ def make_constraint(
         mc_samples=options.mc_samples,
         weight_floor=options.weight_floor,
         excess_over=threshold if options.scvar_excess else None,
+        threshold=threshold,
     )
     if options.actor_risk != "constraint":
         if spec.cost_critic not in ("gmm", "gaussian"):
@@ -125,7 +133,9 @@ def make_constraint(
                 f"actor_risk={options.actor_risk!r} reads a distribution; {algorithm!r}'s cost critic "
                 f"({spec.cost_critic}) gives none: use actor_risk='constraint'."
             )
-        direction = make_risk(options.actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples)
+        direction = make_risk(
+            options.actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples, threshold=threshold
+        )
         risk = SteeredRisk(risk, direction)
     if spec.cost_critic == "gmm" and cost_critic_network is None and options.loc_range is None:
         raise ValueError(

@@ -143,7 +143,7 @@ class ConstraintOptions:
         actor_risk: the risk measure whose gradient the actor's step follows while the constraint and its dual read
             the preset's risk (:class:`~torchrl_scvar.risk.SteeredRisk`): ``"constraint"`` (the preset's own risk,
             the paper) or a name of :data:`RISKS`, for a distributional cost critic (GMM or Gaussian); None: the
-            preset's (``gmm_ssac_measured``: ``"mixture_cvar"``).
+            preset's (``gmm_ssac_measured``: ``"cvar_bound"``, the CVaR bound at the threshold d).
     """
 
     alpha: float | None = _option(None, Number(0, 1, open_low=True, allow_none=True), "tail")

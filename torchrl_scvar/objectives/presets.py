@@ -18,6 +18,7 @@ gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
 gmm_ssac_plus      GMM          SCVaR + its excess over d        kappa(s), state-wise (ours; see below)
 gmm_ssac_measured  GMM          SCVaR + its excess over d        lambda (measured CVaR of episode costs) + kappa(s)
+                                (actor: the CVaR bound at d)
 ================== ============ ================================ ==================================================
 
 Every constrained preset takes ``dual_signal`` (:class:`ConstraintOptions`): ``"critic"`` (the multiplier learns
@@ -29,9 +30,12 @@ risk measure read on the measured costs).
 ``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with a measured multiplier
 lambda on the empirical CVaR_alpha of the last 10 training episodes' costs against D (``dual_signal=
 "episode_risk"``) beside the critic's kappa(s) (the actor's coefficient is ``lambda + kappa(s)``), the actor's
-step along the exact mixture CVaR's gradient (``actor_risk="mixture_cvar"``: SCVaR's own slope in the action is
-fit noise where every action reaches the catastrophe, :class:`~torchrl_scvar.risk.SteeredRisk`), and the actor's
-loss divided by 1 + coefficient.
+step along the gradient of the mixture's CVaR bound at d (``actor_risk="cvar_bound"``, ``d + E[(G - d)_+] /
+alpha``: it sees the weight above d, which SCVaR ignores, and has no tail point that jumps, as the exact mixture
+CVaR's does where a mode's weight is near alpha; :class:`~torchrl_scvar.risk.SteeredRisk`), the actor's loss
+divided by 1 + coefficient, and SAC's entropy target at -2 per action dimension (TorchRL's -1 keeps the least
+risky policy a measurable distance inside the action bounds: docs/losses.md, "Why the actor ignored a capped
+multiplier").
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
@@ -74,8 +78,17 @@ RISKS = (
     "ucb",
     "max_scvar_mixture_cvar",
     "quantile_cvar",
+    "cvar_bound",
 )
-TAIL_RISKS = ("gaussian_cvar", "scvar", "mixture_cvar", "mc_cvar", "max_scvar_mixture_cvar", "quantile_cvar")
+TAIL_RISKS = (
+    "gaussian_cvar",
+    "scvar",
+    "mixture_cvar",
+    "mc_cvar",
+    "max_scvar_mixture_cvar",
+    "quantile_cvar",
+    "cvar_bound",
+)
 """The risks with a tail level alpha."""
 ACTOR_RISKS = ("constraint", *RISKS)
 POLICY_STEPS = ("penalty", "cppo", "cvar_cpo", "log_barrier", "trust_region")
@@ -97,6 +110,9 @@ class Algorithm:
     options: tuple[tuple[str, object], ...] = ()
     """The preset's own values of the :data:`PRESET_OPTIONS` of :class:`ConstraintOptions` (the paper's
     elsewhere); a user's explicit value wins."""
+    target_entropy_per_dim: float | None = None
+    """SAC's entropy target per action dimension (the SAC recipe's ``loss.target_entropy`` when null); None:
+    TorchRL's ``"auto"``, -1 per dimension."""
     policy_step: str = "penalty"
     """How the constraint enters the policy's step (:data:`POLICY_STEPS`): ``"penalty"``, a multiplier times the
     risk (every SAC preset; the PPO recipe's :class:`SafePPOLoss`), ``"cppo"`` (:class:`CPPOLoss`), ``"cvar_cpo"``
@@ -182,7 +198,8 @@ ALGORITHMS: dict[str, Algorithm] = {
     "gmm_ssac_measured": Algorithm(
         "ours, not the paper's: gmm_ssac_plus with a measured multiplier beside kappa(s) (lambda on the empirical "
         "CVaR_alpha of the last 10 training episodes' costs against D; coefficient lambda + kappa(s)), the actor "
-        "stepping along the mixture CVaR's gradient, its loss divided by 1 + its coefficient",
+        "stepping along the gradient of the mixture's CVaR bound at d, its loss divided by 1 + its coefficient, "
+        "SAC's entropy target -2 per action dimension",
         "gmm",
         "scvar",
         alpha=0.5,
@@ -190,8 +207,9 @@ ALGORITHMS: dict[str, Algorithm] = {
             *_PLUS_OPTIONS,
             ("dual_signal", "episode_risk"),
             ("normalize_actor", True),
-            ("actor_risk", "mixture_cvar"),
+            ("actor_risk", "cvar_bound"),
         ),
+        target_entropy_per_dim=-2.0,
     ),
 }
 

@@ -76,6 +76,8 @@ RECIPES = {
             "optim.batch_size": Number(1, integer=True),
             "optim.utd_ratio": Number(0, open_low=True),
             "optim.target_update_tau": Number(0, 1, open_low=True),
+            "loss.entropy_init": Number(0, open_low=True),
+            "loss.target_entropy": Number(names=("auto",), allow_none=True),
         },
     ),
     "ppo_scvar": Recipe(

@@ -74,7 +74,11 @@ def make_sac_loss(settings: Settings, env: EnvBase) -> tuple[SafeSACLoss, torch.
         gamma=config["gamma"],
         options=settings.constraint,
         cost_limit=settings.cost_limit,
-        sac_kwargs={"loss_function": "l2", "alpha_init": config["loss"]["entropy_init"]},
+        sac_kwargs={
+            "loss_function": "l2",
+            "alpha_init": config["loss"]["entropy_init"],
+            "target_entropy": settings.target_entropy(action_spec.shape[-1]),
+        },
     )
     if (
         loss.constraint is not None

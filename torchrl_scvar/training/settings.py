@@ -33,6 +33,16 @@ class Settings:
     """The preset's constraint settings from the ``loss`` section (the GMM head's ``loc_range`` defaults to the
     env's range of discounted cost returns)."""
 
+    def target_entropy(self, action_dim: int) -> float | str:
+        """SAC's entropy target: ``loss.target_entropy``, else the preset's per action dimension times
+        ``action_dim``, else TorchRL's ``"auto"`` (``-action_dim``). A run stored before the key existed reads the
+        preset's."""
+        value = self.config["loss"].get("target_entropy")
+        if value is not None:
+            return value
+        per_dim = self.algorithm.target_entropy_per_dim
+        return "auto" if per_dim is None else per_dim * action_dim
+
     def resolved(self) -> dict[str, object]:
         """The values a run uses where its configuration says null (the preset's, the env's, Eq. 19's), flat:
         what the run directory and the loggers' hyperparameters record."""
