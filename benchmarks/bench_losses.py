@@ -24,7 +24,7 @@ CASES = [
     ("gmm_ssac", {"num_components": 8, "compiled_em": False}),
     ("gmm_ssac", {"dual": "statewise"}),
     ("gmm_ssac_plus", {}),
-    ("gmm_ssac_measured", {}),  # its actor's step reads the exact mixture CVaR: a quantile solve per update
+    ("gmm_ssac_measured", {}),  # its actor steps along the CVaR bound at d: a closed form, no quantile solve
 ]
 
 

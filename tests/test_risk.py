@@ -48,19 +48,15 @@ def reference_var(loc, scale, weight, alpha):
     return optimize.brentq(excess, low, high, xtol=1e-14, rtol=1e-15, maxiter=500)
 
 
-def reference_cvar(loc, scale, weight, alpha):
-    if alpha == 1:
-        return float(np.sum(np.asarray(weight) * np.asarray(loc)))
-    value_at_risk = reference_var(loc, scale, weight, alpha)
-    tail = 0.0
+def reference_excess(loc, scale, weight, point):
+    """``E[(X - point)_+]`` of a Gaussian mixture by numerical integration, each component in its own units."""
+    total = 0.0
     for mu, sigma, w in zip(loc, scale, weight, strict=True):
-        # Each component's tail in its own standard units, where the integrand is smooth whatever sigma is.
-        # quad misses the mass of an infinite interval far from the origin: integrate over [z, 40] split at 0.
-        z = max((value_at_risk - mu) / sigma, -40.0)
+        z = max((point - mu) / sigma, -40.0)
         if z >= 40:
             continue
         part, _ = integrate.quad(
-            lambda u, mu=mu, sigma=sigma: (mu + sigma * u) * stats.norm.pdf(u),
+            lambda u, mu=mu, sigma=sigma: (mu + sigma * u - point) * stats.norm.pdf(u),
             z,
             40.0,
             points=[0.0] if z < 0 else None,
@@ -68,8 +64,16 @@ def reference_cvar(loc, scale, weight, alpha):
             epsrel=1e-12,
             limit=200,
         )
-        tail += w * part
-    return tail / alpha
+        total += w * part
+    return total
+
+
+def reference_cvar(loc, scale, weight, alpha):
+    """The Rockafellar-Uryasev form at scipy's VaR: ``VaR + E[(X - VaR)_+] / alpha``."""
+    if alpha == 1:
+        return float(np.sum(np.asarray(weight) * np.asarray(loc)))
+    value_at_risk = reference_var(loc, scale, weight, alpha)
+    return value_at_risk + reference_excess(loc, scale, weight, value_at_risk) / alpha
 
 
 # --- Gaussian CVaR -------------------------------------------------------------------------------------------
@@ -341,26 +345,6 @@ def test_max_risk_is_at_least_scvar_and_the_mixture_cvar():
     )
     assert value[0].item() == pytest.approx(7.2961, abs=1e-4)  # the counterexample: the mixture CVaR wins
     assert measure.uses_alpha and measure.alpha == 0.1
-
-
-def reference_excess(loc, scale, weight, point):
-    """``E[(X - point)_+]`` of a Gaussian mixture by numerical integration, each component in its own units."""
-    total = 0.0
-    for mu, sigma, w in zip(loc, scale, weight, strict=True):
-        z = max((point - mu) / sigma, -40.0)
-        if z >= 40:
-            continue
-        part, _ = integrate.quad(
-            lambda u, mu=mu, sigma=sigma: (mu + sigma * u - point) * stats.norm.pdf(u),
-            z,
-            40.0,
-            points=[0.0] if z < 0 else None,
-            epsabs=1e-13,
-            epsrel=1e-12,
-            limit=200,
-        )
-        total += w * part
-    return total
 
 
 @settings(max_examples=100, deadline=None)
