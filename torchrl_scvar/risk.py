@@ -239,8 +239,8 @@ def cvar_bound(loc: Tensor, scale: Tensor, weight: Tensor, alpha: float | Tensor
         >>> import torch
         >>> from torchrl_scvar import cvar_bound
         >>> loc, scale, weight = torch.tensor([[0.0, 5.0]]), torch.tensor([[1e-3, 1e-3]]), torch.tensor([[0.9, 0.1]])
-        >>> cvar_bound(loc, scale, weight, alpha=0.1, threshold=2.0)  # 2 + 0.1 * (5 - 2) / 0.1
-        tensor([5.0000])
+        >>> round(cvar_bound(loc, scale, weight, alpha=0.1, threshold=2.0).item(), 4)  # 2 + 0.1 * (5 - 2) / 0.1
+        5.0
     """
     check_mixture(loc, scale, weight)
     threshold = check_nonnegative_number(threshold, "threshold")
