@@ -65,6 +65,8 @@ def test_sacs_entropy_target_is_the_users_else_the_presets_per_action_dimension(
     settings = resolve_settings(toy_config(tmp_path, f"algorithm={algorithm}", f"loss.target_entropy={value}"))
     loss, _ = make_sac_loss(settings, make_env("RiskToy"))  # one action dimension
     assert loss.target_entropy.item() == expected
+    recorded = {"null": "-2 x dim(A)" if algorithm == "gmm_ssac_measured" else "auto"}.get(value, value)
+    assert str(settings.resolved()["target_entropy"]) == recorded
     with pytest.raises(ConfigError, match="loss.target_entropy='high' must be a number or 'auto'"):
         run(toy_config(tmp_path / "bad", "loss.target_entropy=high"))
 

@@ -58,6 +58,11 @@ class Settings:
             "threshold": self.threshold,
             "total_frames": self.config["collector"]["total_frames"],
         }
+        if "target_entropy" in self.config["loss"]:  # the SAC recipe's
+            per_dim = self.algorithm.target_entropy_per_dim
+            preset = "auto" if per_dim is None else f"{per_dim:g} x dim(A)"
+            chosen = self.config["loss"]["target_entropy"]
+            values["target_entropy"] = preset if chosen is None else chosen
         if not algorithm.constrained:
             return values
         values.update(
