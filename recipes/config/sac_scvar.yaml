@@ -17,6 +17,7 @@ loss:
   dual_window: 10          # measured signals: N finished training episodes (OmniSafe: 10)
   dual_warmup_frames: 0    # measured signals: frames before lambda moves (OmniSafe's ~200k is beyond a 100k budget)
   normalize_actor: null    # divide the actor's loss by 1 + its coefficient (OmniSafe, FSRL, SafePO); null: the preset's
+  nonnegative_target: null # clamp a TD cost critic's bootstrapped cost-to-go at 0 (ours); null: the preset's, else on exactly with a measured dual_signal
   actor_risk: null         # the risk whose gradient the actor follows while the dual reads the preset's: constraint (the paper) or a risk name, e.g. mixture_cvar or cvar_bound (the CVaR bound at d); null: the preset's (gmm_ssac_measured: cvar_bound)
 
 collector:

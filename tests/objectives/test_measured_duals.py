@@ -139,3 +139,40 @@ def test_with_a_statewise_dual_the_coefficient_is_lambda_plus_kappa_s():
     assert kappa.std() > 0  # the critic's multiplier still differs from state to state
     parameters = set(loss.constraint.dual_parameters())
     assert loss.constraint.measured.raw in parameters and len(parameters) > 1  # kappa(s) still learns
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "options", "clamped"),
+    [
+        ("sac_lag", {}, False),  # the paper's critic dual: unclamped, as the official code
+        ("sac_lag", {"dual_signal": "episode_cost"}, True),
+        ("sac_pid", {}, True),
+        ("sac_pid", {"nonnegative_target": False}, False),  # the user's value wins
+        ("cal", {"dual_signal": "pid"}, True),
+        ("wcsac", {"dual_signal": "episode_risk"}, True),
+    ],
+)
+def test_a_measured_multiplier_clamps_the_td_cost_critics_bootstrap_at_0(algorithm, options, clamped):
+    from tensordict import TensorDict
+
+    critic = make_loss(algorithm, cost_limit=25.0, **options).constraint.cost_critic
+    assert critic.nonnegative_target is clamped
+    keys = critic.out_keys
+    members = (critic.num_members,) if critic.num_members > 1 else ()
+    value = torch.tensor([-50.0, -0.5, 0.0, 3.0]).reshape(4, 1).expand(*members, 4, 1)
+    bootstrap = TensorDict({key: value if i == 0 else value.abs() + 1 for i, key in enumerate(keys)}, [])
+    cost = torch.tensor([[1.0], [0.0], [2.0], [1.0]])
+    (target, *_) = critic.regression_target(bootstrap, bootstrap, cost, torch.zeros(4, 1, dtype=torch.bool), 0.5)
+    read = value.squeeze(-1).movedim(0, -1) if members else value  # an ensemble's [E, 4, 1] as [4, E]
+    torch.testing.assert_close(target, cost + 0.5 * (read.clamp_min(0) if clamped else read))
+    if clamped:
+        assert (target >= 0).all()  # c + gamma max(Q_c', 0) >= c >= 0
+
+
+def test_nonnegative_target_is_refused_for_a_gmm_critic():
+    from torchrl_scvar.objectives import ALGORITHMS
+    from torchrl_scvar.objectives.options import ignored_by_preset
+
+    reason = ignored_by_preset("nonnegative_target", ALGORITHMS["gmm_ssac"], "batch", "critic")
+    assert reason is not None and "loss.nonnegative_loc" in reason
+    assert ignored_by_preset("nonnegative_target", ALGORITHMS["sac_pid"], "batch", "pid") is None

@@ -154,14 +154,15 @@ def make_constraint(
         positive_map=options.positive_map,
         in_keys=in_keys,
     )
+    clamp = {"nonnegative_target": options.nonnegative_target}
     if spec.cost_critic == "scalar":
-        critic = ScalarCostCritic(network)
+        critic = ScalarCostCritic(network, **clamp)
     elif spec.cost_critic == "gaussian":
-        critic = GaussianCostCritic(network)
+        critic = GaussianCostCritic(network, **clamp)
     elif spec.cost_critic == "ensemble":
-        critic = EnsembleCostCritic(network, num_members=options.ensemble_size)
+        critic = EnsembleCostCritic(network, num_members=options.ensemble_size, **clamp)
     elif spec.cost_critic == "quantile":
-        critic = QuantileCostCritic(network, QUANTILES)
+        critic = QuantileCostCritic(network, QUANTILES, **clamp)
     else:
         critic = GMMCostCritic(
             network,

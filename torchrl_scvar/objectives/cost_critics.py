@@ -49,6 +49,11 @@ _VARIANCE_RANGE = (1e-8, 1e8)
 class CostCritic:
     """Base of the cost-critic kinds. ``network`` is the TensorDict module whose outputs the kind reads.
 
+    ``nonnegative_target``: the TD kinds (scalar, Gaussian mean, ensemble, quantile) clamp the bootstrapped
+    cost-to-go at 0 in their targets, ``c + gamma max(Q_c', 0)``: a return of non-negative costs never is negative,
+    and an actor that minimises the critic under a large multiplier otherwise finds where it extrapolates below 0,
+    and the bootstrap carries that down the whole function (docs/losses.md, "The cost critic's negative drift").
+
     Attributes:
         num_members: how many copies of the network the loss keeps (an ensemble's size, else 1).
         num_components: K of the mixture the kind reports.
@@ -57,7 +62,7 @@ class CostCritic:
     num_members = 1
     expected_outputs = 1
 
-    def __init__(self, network: TensorDictModule) -> None:
+    def __init__(self, network: TensorDictModule, *, nonnegative_target: bool = False) -> None:
         if not isinstance(network, TensorDictModule):
             raise ValueError(f"network must be a tensordict.nn.TensorDictModule; got {type(network).__name__}.")
         if len(network.out_keys) != self.expected_outputs:
@@ -67,6 +72,12 @@ class CostCritic:
             )
         self.network = network
         self.out_keys = list(network.out_keys)
+        self.nonnegative_target = nonnegative_target
+
+    def bootstrap_value(self, value: Tensor) -> Tensor:
+        """The target network's value at (s', a') as the TD kinds' targets read it (clamped at 0 where
+        ``nonnegative_target``)."""
+        return value.clamp_min(0) if self.nonnegative_target else value
 
     @property
     def num_components(self) -> int:
@@ -107,7 +118,8 @@ class ScalarCostCritic(CostCritic):
         return value, value.new_zeros(value.shape), value.new_ones(value.shape)
 
     def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
-        return (_td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0])).detach(),)
+        value = self.bootstrap_value(bootstrap.get(self.out_keys[0]))
+        return (_td_target(cost, terminated, gamma, value).detach(),)
 
     def regression_loss(self, prediction, target):
         return 0.5 * (prediction.get(self.out_keys[0]) - target[0]).square().squeeze(-1)
@@ -133,6 +145,7 @@ class GaussianCostCritic(CostCritic):
 
     def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
         next_mean, next_variance = (bootstrap.get(key).detach() for key in self.out_keys)
+        next_mean = self.bootstrap_value(next_mean)
         live = (~terminated).to(cost.dtype)
         mean_target = cost + gamma * live * next_mean
         variance_target = (
@@ -157,8 +170,8 @@ class EnsembleCostCritic(CostCritic):
     ``c + gamma Q_c,i'`` (official ``cal.py`` with its default ``intrgt_max=False``). The loss keeps the members
     as copies of one scalar network with separately initialised parameters."""
 
-    def __init__(self, network: TensorDictModule, num_members: int = 4) -> None:
-        super().__init__(network)
+    def __init__(self, network: TensorDictModule, num_members: int = 4, *, nonnegative_target: bool = False) -> None:
+        super().__init__(network, nonnegative_target=nonnegative_target)
         check_positive_int(num_members, "num_members")
         self.num_members = num_members
 
@@ -169,7 +182,7 @@ class EnsembleCostCritic(CostCritic):
 
     def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
         members = bootstrap.get(self.out_keys[0]).squeeze(-1).movedim(0, -1)  # [E, *batch, 1] -> [*batch, E]
-        return (_td_target(cost, terminated, gamma, members).detach(),)
+        return (_td_target(cost, terminated, gamma, self.bootstrap_value(members)).detach(),)
 
     def regression_loss(self, prediction, target):
         members = prediction.get(self.out_keys[0]).squeeze(-1).movedim(0, -1)
@@ -337,8 +350,15 @@ class QuantileCostCritic(CostCritic):
         kappa: the Huber threshold.
     """
 
-    def __init__(self, network: TensorDictModule, num_quantiles: int = 25, *, kappa: float = 1.0) -> None:
-        super().__init__(network)
+    def __init__(
+        self,
+        network: TensorDictModule,
+        num_quantiles: int = 25,
+        *,
+        kappa: float = 1.0,
+        nonnegative_target: bool = False,
+    ) -> None:
+        super().__init__(network, nonnegative_target=nonnegative_target)
         check_positive_int(num_quantiles, "num_quantiles")
         if not kappa > 0:
             raise ValueError(f"kappa must be > 0; got {kappa}.")
@@ -362,7 +382,8 @@ class QuantileCostCritic(CostCritic):
         )
 
     def regression_target(self, prediction, bootstrap, cost, terminated, gamma):
-        return (_td_target(cost, terminated, gamma, bootstrap.get(self.out_keys[0])).detach(),)
+        value = self.bootstrap_value(bootstrap.get(self.out_keys[0]))
+        return (_td_target(cost, terminated, gamma, value).detach(),)
 
     def regression_loss(self, prediction, target):
         return quantile_huber_loss(prediction.get(self.out_keys[0]), target[0], self.kappa)

@@ -68,6 +68,11 @@ OPTION_SCOPES: dict[str, Callable[[Algorithm, str, str], str | None]] = {
     "statewise": lambda algorithm, dual, signal: (
         None if dual == "statewise" else f"it is the state-wise multiplier's, and loss.dual is {dual}"
     ),
+    "td_critic": lambda algorithm, dual, signal: (
+        None
+        if algorithm.cost_critic in ("scalar", "gaussian", "ensemble", "quantile")
+        else f"its cost critic, {algorithm.cost_critic}, has no TD target to clamp (a GMM's: loss.nonnegative_loc)"
+    ),
     "measured": lambda algorithm, dual, signal: (
         None if signal != "critic" else "it is a measured multiplier's, and loss.dual_signal is critic"
     ),
@@ -140,6 +145,11 @@ class ConstraintOptions:
             None: the preset's.
         dual_window, dual_warmup_frames: the measured signal's N episodes and the frames before lambda moves.
         normalize_actor: divide the actor's loss by 1 + its coefficient; None: the preset's.
+        nonnegative_target: clamp the bootstrapped cost-to-go at 0 in a TD cost critic's target (scalar, Gaussian
+            mean, ensemble, quantile; :class:`~torchrl_scvar.objectives.CostCritic`); None: the preset's, else on
+            exactly where the multiplier is measured (ours: a measured lambda keeps rising while the episodes
+            violate, and the actor it weights drives an unclamped critic's value below 0 without end; the
+            critic-driven duals of the paper's presets stay unclamped, as the official code).
         actor_risk: the risk measure whose gradient the actor's step follows while the constraint and its dual read
             the preset's risk (:class:`~torchrl_scvar.risk.SteeredRisk`): ``"constraint"`` (the preset's own risk,
             the paper) or a name of :data:`RISKS`, for a distributional cost critic (GMM or Gaussian); None: the
@@ -177,6 +187,7 @@ class ConstraintOptions:
     dual_window: int = _option(10, Number(1, integer=True), "measured")
     dual_warmup_frames: int = _option(0, Number(0, integer=True), "measured")
     normalize_actor: bool | None = _option(None, Switch(allow_none=True))
+    nonnegative_target: bool | None = _option(None, Switch(allow_none=True), "td_critic")
     actor_risk: str | None = _option(None, Choice(ACTOR_RISKS, allow_none=True), "distribution")
 
     def __post_init__(self) -> None:
@@ -191,12 +202,14 @@ class ConstraintOptions:
 
     def for_preset(self, algorithm: Algorithm) -> ConstraintOptions:
         """These options with every None of :data:`PRESET_OPTIONS` replaced by the preset's value, else the
-        paper's."""
+        paper's (``nonnegative_target``: on exactly with a measured ``dual_signal``)."""
         preset = dict(algorithm.options)
         values = {
             name: preset.get(name, paper) if getattr(self, name) is None else getattr(self, name)
             for name, paper in PRESET_OPTIONS.items()
         }
+        if values["nonnegative_target"] is None:
+            values["nonnegative_target"] = values["dual_signal"] != "critic"
         return dataclasses.replace(self, **values)
 
 

@@ -225,6 +225,7 @@ PRESET_OPTIONS = {
     "dual_signal": "critic",
     "normalize_actor": False,
     "actor_risk": "constraint",
+    "nonnegative_target": None,
 }
 
 
