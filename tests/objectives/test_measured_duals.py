@@ -176,3 +176,31 @@ def test_nonnegative_target_is_refused_for_a_gmm_critic():
     reason = ignored_by_preset("nonnegative_target", ALGORITHMS["gmm_ssac"], "batch", "critic")
     assert reason is not None and "loss.nonnegative_loc" in reason
     assert ignored_by_preset("nonnegative_target", ALGORITHMS["sac_pid"], "batch", "pid") is None
+
+
+def critic_at_the_policy_after_training(nonnegative_target, updates=800):
+    """sac_pid's cost critic at the policy's actions after ``updates`` steps on a replay batch without any cost (the
+    true cost-to-go is 0), lambda held at 100 as after a long violation."""
+    from torchrl.objectives import SoftUpdate
+
+    torch.set_num_threads(1)
+    loss = make_loss("sac_pid", nonnegative_target=nonnegative_target)
+    with torch.no_grad():
+        loss.constraint.measured.value.fill_(100.0)
+    batch = make_batch(batch=64, cost_scale=0.0)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    updater = SoftUpdate(loss, tau=0.05)
+    for _ in range(updates):
+        out = loss(batch.clone())
+        optimizer.zero_grad()
+        sum(value for key, value in out.items() if key.startswith("loss_")).backward()
+        optimizer.step()
+        updater.step()
+    return loss.diagnostics(batch)["risk"].item()
+
+
+def test_the_clamp_stops_the_drift_of_a_cost_critic_that_a_large_lambda_minimises():
+    # Unclamped, the actor finds where the critic dips below 0 and the bootstrap carries the dip to every pair (-55
+    # here after 800 updates, still falling; -0.3 to -34 on three other seeds); clamped, it stays at ~0.01.
+    assert critic_at_the_policy_after_training(False) < -1.0
+    assert critic_at_the_policy_after_training(True) > -0.05
