@@ -49,11 +49,12 @@ ROOT = Path(__file__).resolve().parents[1]
 ALPHA = 0.1  # where the Gaussian fit of the two-route toy's shortcut underestimates its tail (p = alpha)
 ENVS = ("RiskToy", "RiskToySmooth", "RiskToySpread")
 DEFAULT_OUT = ROOT / "runs" / "toy_demo"
-FIXED_PRESET = "gmm_ssac_plus (ours)"
+FIXED_PRESET = "gmm_ssac_measured (ours)"
 # (label, preset, extra overrides, toys it runs on: None for all); the first four are the proof's, the others context.
 VARIANTS = (
-    (FIXED_PRESET, "gmm_ssac_plus", (), None),
-    ("gmm_ssac_measured (ours)", "gmm_ssac_measured", (), None),
+    (FIXED_PRESET, "gmm_ssac_measured", (), None),
+    # Its predecessor, the subject of the proof before it (SCVaR plus its excess steers the actor; kappa(s) alone).
+    ("gmm_ssac_plus (ours)", "gmm_ssac_plus", (), None),
     # A CVaR_0.1 read on 10 episodes is their largest cost: one tail sample, so lambda flips with it.
     ("gmm_ssac_measured, 100-episode window", "gmm_ssac_measured", ("loss.dual_window=100",), None),
     # Without dividing the actor's loss by 1 + kappa(s) + lambda state by state (results/toy_demo_final2: no better).
