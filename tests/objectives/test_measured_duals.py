@@ -200,7 +200,8 @@ def critic_at_the_policy_after_training(nonnegative_target, updates=800):
 
 
 def test_the_clamp_stops_the_drift_of_a_cost_critic_that_a_large_lambda_minimises():
-    # Unclamped, the actor finds where the critic dips below 0 and the bootstrap carries the dip to every pair (-55
-    # here after 800 updates, still falling; -0.3 to -34 on three other seeds); clamped, it stays at ~0.01.
-    assert critic_at_the_policy_after_training(False) < -1.0
+    # Unclamped, the actor finds where the critic dips below 0 and the bootstrap carries the dip to every pair: after
+    # 800 updates, -0.17 to -399 over 12 seeds (median ~ -2, still falling); clamped, 0.004 to 0.033 over the same
+    # seeds. The bound between them leaves both sides a margin on any machine's rounding.
+    assert critic_at_the_policy_after_training(False) < -0.05
     assert critic_at_the_policy_after_training(True) > -0.05
