@@ -1,10 +1,10 @@
-"""Per-update time of GMM-SPPO and the SRCPO repository's baselines (CPPO, CVaR-CPO, SDAC, SDPO) against PPO-Lag (and
-PPO) on one minibatch and 256x256 networks, measured in one run.
+"""Per-update time of GMM-SPPO and the SRCPO repository's baselines (CPPO, CVaR-CPO, SDAC, SDPO, SRCPO) against
+PPO-Lag (and PPO) on one minibatch and 256x256 networks, measured in one run.
 Goal on 2 CPU cores: GMM-SPPO at most 1.25x PPO-Lag at K = 4. An update is one minibatch step: the loss, backward,
 an Adam step and the cost critic's soft target update. Also measured: ``compute_advantages`` on the whole collected
 batch (GAE, cost GAE and the cost critic's targets, once per batch), and the per-batch total with the recipe's
-epochs and minibatches. SDAC's minibatch update regresses its critics only; its policy's trust-region step runs once
-per batch and is counted with ``compute_advantages``.
+epochs and minibatches. SDAC's and SRCPO's minibatch updates regress their critics only; their policy's trust-region
+step (and SRCPO's step on beta) runs once per batch and is counted with ``compute_advantages``.
 
     python -m benchmarks.bench_ppo [--minibatch 64] [--batch 2048] [--epochs 10] [--device cuda]
 """
@@ -33,12 +33,17 @@ def make_ppo_case(
 
     task = task_constraint("HopperVelocity")
     spec = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
-    actor = make_actor(OBSERVATION_DIM, spec, return_log_prob=True)
-    trust_region = PPO_ALGORITHMS[algorithm].policy_step == "trust_region"
+    preset = PPO_ALGORITHMS[algorithm]
+    # SRCPO's networks read its CVaR's dual variable beside the observation.
+    num_betas = 1 if preset.policy_step == "spectral_trust_region" else 0
+    network_input = {"observation_key": "beta_observation"} if num_betas else {}
+    actor = make_actor(OBSERVATION_DIM + num_betas, spec, return_log_prob=True, **network_input)
     loss = make_safe_ppo_loss(
         algorithm,
         actor,
-        make_qvalue(OBSERVATION_DIM, ACTION_DIM) if trust_region else make_value(OBSERVATION_DIM),
+        make_qvalue(OBSERVATION_DIM + num_betas, ACTION_DIM, **network_input)
+        if preset.trust_region
+        else make_value(OBSERVATION_DIM),
         observation_dim=OBSERVATION_DIM,
         threshold=task.threshold,
         options=ConstraintOptions(compiled_em=compiled_em, loc_range=task.loc_range, **kwargs),
@@ -55,10 +60,13 @@ def make_ppo_case(
     batch.update({"discounted_episode_cost": spent[:-1], "episode_steps": steps[:-1]})
     batch.set(("next", "discounted_episode_cost"), spent[1:])
     batch.set(("next", "episode_steps"), steps[1:])
+    if num_betas:
+        beta = torch.full((batch_size, num_betas), 0.5, device=device)
+        batch.update({"risk_beta": beta, "beta_observation": torch.cat([batch.get("observation"), beta], -1)})
 
     def advantages() -> None:
         loss.compute_advantages(batch)
-        if trust_region:  # SDAC's policy step, once per batch after the epochs
+        if preset.trust_region:  # SDAC's and SRCPO's policy step, once per batch after the epochs
             loss.after_epochs(batch)
 
     advantages()
@@ -101,6 +109,7 @@ def main() -> None:
         "cvar_cpo": {},
         "sdac": {},
         "sdpo": {},
+        "srcpo": {},
     }
     closures = {
         name: make_ppo_case(name.split()[0], device, args.batch, args.minibatch, **kw) for name, kw in cases.items()

@@ -156,7 +156,7 @@ def _task_cells(env: str, frames: int, seeds=(0, 1, 2)) -> list[Cell]:
 def _ppo_task_cells(env: str, frames: int, seeds=(0, 1, 2)) -> list[Cell]:
     # The paper's PPO ablation (its E.7, Fig. 18): GMM-SPPO beside PPO-Lag, CVaR-PPO and the SRCPO repository's
     # baselines (docs/ppo_baselines.md), each at its preset's alpha (0.25 for the SRCPO repository's, as there).
-    rows = ("ppo_lag", "cvar_ppo", "gmm_sppo", "cppo", "cvar_cpo", "sdac", "sdpo")
+    rows = ("ppo_lag", "cvar_ppo", "gmm_sppo", "cppo", "cvar_cpo", "sdac", "sdpo", "srcpo")
     checkpoints = ("checkpoint.interval_frames=100000", "eval.interval_frames=50000")
     return [
         Cell(env, algorithm, seed, frames, checkpoints, run_label(algorithm, None, None), recipe="ppo_scvar")

@@ -1,5 +1,5 @@
-"""GMM-SPPO and its PPO-family baselines (ppo, ppo_lag, cvar_ppo, cppo, cvar_cpo, sdac, sdpo) on environments with
-costs.
+"""GMM-SPPO and its PPO-family baselines (ppo, ppo_lag, cvar_ppo, cppo, cvar_cpo, sdac, sdpo, srcpo) on environments
+with costs.
 
     python recipes/ppo_scvar.py                                   # GMM-SPPO on HopperVelocity
     python recipes/ppo_scvar.py algorithm=ppo_lag env=SafetyCarGoal1 loss.dual_signal=episode_cost
@@ -64,7 +64,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
             out = update(data[indices])
             run.updates += 1
         else:
-            if isinstance(loss, (CPPOLoss, CVaRCPOLoss, SDACLoss)):  # their once-a-batch step, after the epochs
+            if isinstance(loss, (CPPOLoss, CVaRCPOLoss, SDACLoss)):  # their once-a-batch step (SRCPO's too)
                 loss.after_epochs(data)
         collector.update_policy_weights_()
         run.log_batch(data, out, None if out is None else loss.diagnostics(data))

@@ -8,7 +8,12 @@ import pytest
 import torch
 from scipy import optimize
 
-from torchrl_scvar.trust_region import conjugate_gradient, constrained_trust_region_step, fisher_vector_product
+from torchrl_scvar.trust_region import (
+    conjugate_gradient,
+    constrained_trust_region_step,
+    fisher_vector_product,
+    multi_target_trust_region_step,
+)
 
 f64 = torch.float64
 
@@ -113,9 +118,66 @@ def test_where_no_step_meets_the_constraint_it_recovers_along_the_constraint_gra
     assert step.predicted_kl == pytest.approx(max_kl, rel=1e-4)
 
 
-def test_bad_input_is_refused():
+def least_kl_step(h, g, constraints, max_kl):
+    """SRCPO's step written on x: the least x^T H x / 2 with g^T x >= sqrt(2 max_kl g^T H^-1 g) (unless a
+    constraint is violated: then no objective row, and each violated constraint asks for b^T x <= -sqrt(2 max_kl
+    b^T H^-1 b)) and b^T x + c <= 0 for each other constraint the ball reaches, by scipy's SLSQP; then shrunk into
+    the ball."""
+    h_np = h.numpy()
+
+    def reach(vector):
+        return math.sqrt(2 * max_kl * float(vector @ torch.linalg.solve(h, vector)))
+
+    violated = any(c > 0 for _, c in constraints)
+    rows, bounds = ([] if violated else [-g.numpy()]), ([] if violated else [-reach(g)])
+    for b, c in constraints:
+        if c > 0:
+            rows.append(b.numpy()), bounds.append(-reach(b))
+        elif c + reach(b) >= 0:
+            rows.append(b.numpy()), bounds.append(-c)
+    result = optimize.minimize(
+        lambda x: 0.5 * x @ h_np @ x,
+        np.zeros(len(g)),
+        jac=lambda x: h_np @ x,
+        constraints=[optimize.LinearConstraint(np.stack(rows), -np.inf, np.array(bounds))],
+        method="SLSQP",
+        options={"ftol": 1e-15, "maxiter": 1000},
+    )
+    assert result.success
+    x = torch.tensor(result.x, dtype=f64)
+    return x * min(1.0, math.sqrt(max_kl / (0.5 * float(x @ h @ x))))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("violations", [[-10.0], [-0.01], [-0.002, -0.03], [0.02], [0.01, -0.005]])
+def test_srcpos_step_is_the_least_kl_step_that_meets_its_targets(seed, violations):
+    h, g, b1, b2 = setup(seed)
+    gradients = [b1, b2][: len(violations)]
+    max_kl = 0.01
+    step = multi_target_trust_region_step(g, gradients, violations, lambda v: h @ v, max_kl, cg_iterations=40)
+    assert step.recovery == any(c > 0 for c in violations)
+    expected = least_kl_step(h, g, list(zip(gradients, violations, strict=True)), max_kl)
+    torch.testing.assert_close(step.step, expected, rtol=2e-3, atol=2e-5)
+    assert step.predicted_kl <= max_kl * (1 + 1e-6)
+
+
+def test_srcpos_step_with_slack_constraints_is_trpos_and_a_violated_one_descends_it():
+    h, g, b1, _ = setup()
+    max_kl = 0.01
+    inverse_g, inverse_b = torch.linalg.solve(h, g), torch.linalg.solve(h, b1)
+    free = multi_target_trust_region_step(g, [b1], [-10.0], lambda v: h @ v, max_kl, cg_iterations=40)
+    trpo = math.sqrt(2 * max_kl / float(g @ inverse_g)) * inverse_g
+    torch.testing.assert_close(free.step, trpo, rtol=1e-4, atol=1e-7)
+    violated = multi_target_trust_region_step(g, [b1], [5.0], lambda v: h @ v, max_kl, cg_iterations=40)
+    expected = -math.sqrt(2 * max_kl / float(b1 @ inverse_b)) * inverse_b
+    torch.testing.assert_close(violated.step, expected, rtol=1e-4, atol=1e-7)
+    assert violated.recovery and violated.predicted_kl == pytest.approx(max_kl, rel=1e-4)
+
+
+@pytest.mark.parametrize("step_function", [constrained_trust_region_step, multi_target_trust_region_step])
+def test_bad_input_is_refused(step_function):
     h, g, b1, _ = setup()
     with pytest.raises(ValueError, match="max_kl must be > 0"):
-        constrained_trust_region_step(g, [b1], [0.0], lambda v: h @ v, 0.0)
+        step_function(g, [b1], [0.0], lambda v: h @ v, 0.0)
     with pytest.raises(ValueError, match="same constraints, at least one"):
-        constrained_trust_region_step(g, [b1], [0.0, 1.0], lambda v: h @ v, 0.01)
+        step_function(g, [b1], [0.0, 1.0], lambda v: h @ v, 0.01)

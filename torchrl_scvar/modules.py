@@ -6,6 +6,7 @@ All networks are TensorDict modules whose keys can be renamed. Critics over (s, 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -22,6 +23,7 @@ __all__ = [
     "COST_CRITIC_KINDS",
     "GMMHead",
     "StackedCritic",
+    "TruncatedNormalSampler",
     "make_actor",
     "make_cost_critic",
     "make_qvalue",
@@ -139,6 +141,55 @@ class StackedCritic(nn.Module):
         return self.mean(*inputs), nn.functional.softplus(self.variance(*inputs))
 
 
+class TruncatedNormalSampler(nn.Module):
+    """A learned law on the unit cube ``[0, 1]^M``: independent Normals of mean ``sigmoid(pre_mean)`` (the
+    parameter, initialised at 0, the mean 0.5) and a fixed standard deviation, truncated to [0, 1]. Its draws are
+    reparameterised (the inverse CDF of a uniform), so a loss of a draw has a gradient in the mean: SRCPO's sampler of
+    its spectral risk's dual variables. The buffer ``current`` ``[M]`` holds the draw the policy acts with.
+
+    Args:
+        size: M, the cube's dimension.
+        std: the Normals' standard deviation (the SRCPO repository's 0.05), > 0.
+    """
+
+    def __init__(self, size: int, std: float = 0.05) -> None:
+        check_positive_int(size, "size")
+        if not std > 0:
+            raise ValueError(f"std must be > 0; got {std}.")
+        super().__init__()
+        self.std = float(std)
+        self.pre_mean = nn.Parameter(torch.zeros(size))
+        self.register_buffer("current", torch.full((size,), 0.5))
+
+    @property
+    def mean(self) -> Tensor:
+        """The untruncated Normals' means ``[M]``."""
+        return torch.sigmoid(self.pre_mean)
+
+    def _standard_bounds(self) -> tuple[Tensor, Tensor]:
+        return -self.mean / self.std, (1 - self.mean) / self.std
+
+    def rsample(self, sample_shape: Sequence[int] = ()) -> Tensor:
+        """Draws ``[*sample_shape, M]`` with a gradient in ``pre_mean``."""
+        low, high = self._standard_bounds()
+        uniform = torch.rand(*sample_shape, len(self.pre_mean), device=self.pre_mean.device)
+        low_cdf, high_cdf = torch.special.ndtr(low), torch.special.ndtr(high)
+        standard = torch.special.ndtri(low_cdf + uniform * (high_cdf - low_cdf))
+        return (self.mean + self.std * standard).clamp(0.0, 1.0)
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        """The log-density ``[*batch]`` of points ``[*batch, M]`` of the cube."""
+        low, high = self._standard_bounds()
+        standard = (value - self.mean) / self.std
+        log_density = -0.5 * standard.square() - 0.5 * math.log(2 * math.pi) - math.log(self.std)
+        return (log_density - torch.log(torch.special.ndtr(high) - torch.special.ndtr(low))).sum(-1)
+
+    @torch.no_grad()
+    def resample(self) -> None:
+        """A new ``current``."""
+        self.current.copy_(self.rsample())
+
+
 def make_actor(
     observation_dim: int,
     action_spec: TensorSpec,
@@ -181,9 +232,15 @@ class _ActorHead(nn.Module):
         return loc, scale, torch.sigmoid(out[..., -1:]).clamp(1e-3, 1 - 1e-3)
 
 
-def make_qvalue(observation_dim: int, action_dim: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:
+def make_qvalue(
+    observation_dim: int,
+    action_dim: int,
+    hidden: Sequence[int] = (256, 256),
+    *,
+    observation_key: NestedKey = "observation",
+) -> ValueOperator:
     """SAC's Q(s, a) network, writing ``"state_action_value"``."""
-    return ValueOperator(_Trunk(observation_dim + action_dim, hidden, 1), in_keys=["observation", "action"])
+    return ValueOperator(_Trunk(observation_dim + action_dim, hidden, 1), in_keys=[observation_key, "action"])
 
 
 def make_value(observation_dim: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import statistics
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -47,6 +48,8 @@ __all__ = [
     "monte_carlo_cvar",
     "quantile_cvar",
     "scvar",
+    "check_spectrum",
+    "spectral_risk_dual",
 ]
 
 
@@ -261,6 +264,43 @@ def quantile_cvar(points: Tensor, alpha: float) -> Tensor:
     index = min(int((1 - alpha) * size), size - 1)
     value_at_risk = points.detach().sort(-1).values[..., index : index + 1]
     return (value_at_risk + (points - value_at_risk).clamp(min=0) / alpha).mean(-1)
+
+
+def check_spectrum(levels: Sequence[float], slopes: Sequence[float]) -> None:
+    """Raise unless ``(levels, slopes)`` is a piecewise-constant spectrum of a spectral risk measure:
+    ``eta(u) = slopes[0] + sum_{k: u >= levels[k]} slopes[k + 1]`` on u in [0, 1], the CDF levels strictly
+    increasing in (0, 1), the slopes >= 0 and the spectrum of unit mass, ``slopes[0] + sum_k slopes[k + 1] (1 -
+    levels[k]) = 1``. CVaR at tail probability alpha is ``levels = (1 - alpha,)``, ``slopes = (0, 1 / alpha)``."""
+    levels, slopes = [float(x) for x in levels], [float(x) for x in slopes]
+    if not levels or len(slopes) != len(levels) + 1:
+        raise ValueError(f"a spectrum has M >= 1 levels and M + 1 slopes; got levels={levels} and slopes={slopes}.")
+    if not (0 < levels[0] and levels[-1] < 1 and all(a < b for a, b in zip(levels, levels[1:], strict=False))):
+        raise ValueError(f"the spectrum's levels must increase strictly inside (0, 1); got {levels}.")
+    if min(slopes) < 0:
+        raise ValueError(f"the spectrum's slopes must be >= 0; got {slopes}.")
+    mass = slopes[0] + sum(slope * (1 - level) for slope, level in zip(slopes[1:], levels, strict=True))
+    if not math.isclose(mass, 1.0, rel_tol=1e-6):
+        raise ValueError(
+            f"the spectrum must have unit mass, slopes[0] + sum slopes[k+1] (1 - levels[k]) = 1; got {mass}."
+        )
+
+
+def spectral_risk_dual(points: Tensor, betas: Tensor, levels: Sequence[float], slopes: Sequence[float]) -> Tensor:
+    """The dual form of the spectral risk measure of N equal-weight points ``[*batch, N]`` with the piecewise
+    spectrum of :func:`check_spectrum`, at the dual variables ``betas`` ``[*batch, M]`` (SRCPO, Kim et al. 2024):
+
+        slopes[0] E[Z] + sum_k slopes[k + 1] ((1 - levels[k]) beta_k + E[(Z - beta_k)+]).
+
+    Each term is at least ``slopes[k + 1] (1 - levels[k]) CVaR_{1 - levels[k]}(Z)`` and equal to it at ``beta_k``
+    the VaR at CDF level ``levels[k]``, so the minimum over betas is the spectral risk itself.
+
+    Returns:
+        ``[*batch]``.
+    """
+    excess = (points.unsqueeze(-2) - betas.unsqueeze(-1)).clamp(min=0).mean(-1)  # [*batch, M]
+    slope = points.new_tensor(slopes[1:])
+    tail = points.new_tensor([1 - level for level in levels])
+    return slopes[0] * points.mean(-1) + (slope * (tail * betas + excess)).sum(-1)
 
 
 def monte_carlo_cvar(

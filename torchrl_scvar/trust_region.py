@@ -14,6 +14,15 @@ through its dual in (lambda >= 0, nu > 0), ``x = H^-1 (g - B lambda) / nu``; whe
 inside the ball (the minimal-KL step that meets them, ``-H^-1 B lambda_0`` with ``lambda_0`` of the QP ``min
 lambda^T S lambda / 2 - c^T lambda``, ``S = B^T H^-1 B``, leaves it), the recovery step goes along that step to the
 ball's edge and ignores the objective, as SDAC does.
+
+SRCPO's step (:func:`multi_target_trust_region_step`) asks instead for targets: the linearised objective raised by
+the most the ball allows along its own gradient, ``sqrt(2 max_kl g^T H^-1 g)`` (TRPO's gain), and each active
+constraint kept, ``b_i^T x + c_i <= 0``; the least-KL step that meets them, ``x = H^-1 (lambda_0 g - B lambda)`` with
+``lambda >= 0`` of the QP ``min lambda^T S lambda / 2 - t^T lambda`` over the active rows (``S`` the Gram matrix
+of ``(-g, b_i)`` in ``H^-1``, ``t`` the targets), is then shrunk into the ball where it leaves it. A constraint is
+active where the ball reaches it, ``c_i + sqrt(2 max_kl b_i^T H^-1 b_i) >= 0``. Where one is violated the
+objective is dropped: each violated constraint asks for the largest decrease the ball allows, the active ones to
+stay met.
 """
 
 from __future__ import annotations
@@ -29,7 +38,13 @@ from torch import Tensor
 
 from torchrl_scvar._validation import check_positive_int
 
-__all__ = ["TrustRegionStep", "conjugate_gradient", "constrained_trust_region_step", "fisher_vector_product"]
+__all__ = [
+    "TrustRegionStep",
+    "conjugate_gradient",
+    "constrained_trust_region_step",
+    "fisher_vector_product",
+    "multi_target_trust_region_step",
+]
 
 
 def conjugate_gradient(
@@ -145,6 +160,54 @@ def constrained_trust_region_step(
     lam, nu = dual
     step = (inverse_g - inverse_b @ torch.as_tensor(lam, dtype=inverse_b.dtype)) / nu
     return TrustRegionStep(step, False, 0.5 * float(fisher_product(step).dot(step)))
+
+
+def multi_target_trust_region_step(
+    gradient: Tensor,
+    constraint_gradients: Sequence[Tensor],
+    violations: Sequence[float],
+    fisher_product: Callable[[Tensor], Tensor],
+    max_kl: float,
+    *,
+    cg_iterations: int = 10,
+) -> TrustRegionStep:
+    """SRCPO's step of the module docstring (its ``MultiTROptimizer``); ``recovery`` where a constraint is violated.
+
+    Args:
+        gradient: ``g`` ``[P]``, of the objective to maximise.
+        constraint_gradients: ``b_i`` ``[P]`` each, of the constraints' values.
+        violations: ``c_i``, each constraint's value minus its threshold (positive where violated).
+        fisher_product: ``v -> H v`` (:func:`fisher_vector_product`, with damping).
+        max_kl: the KL radius, > 0.
+        cg_iterations: conjugate-gradient steps per solve.
+    """
+    if not max_kl > 0:
+        raise ValueError(f"max_kl must be > 0; got {max_kl}.")
+    if len(constraint_gradients) != len(violations) or not constraint_gradients:
+        raise ValueError(
+            f"constraint_gradients and violations must list the same constraints, at least one; got "
+            f"{len(constraint_gradients)} and {len(violations)}."
+        )
+    rows = torch.stack([-gradient, *constraint_gradients], dim=-1)  # [P, 1 + m]: the objective's row is -g
+    inverse_rows = torch.stack([conjugate_gradient(fisher_product, row, cg_iterations) for row in rows.T], dim=-1)
+    s = (rows.T @ inverse_rows).double().numpy()
+    s = 0.5 * (s + s.T)
+    s += np.eye(len(s)) * (max(0.0, -float(np.linalg.eigvalsh(s).min())) + 1e-12)
+    reach = np.sqrt(np.clip(2 * max_kl * np.diag(s), 0.0, None))
+    c = np.asarray(violations, dtype=np.float64)
+    recovery = bool((c > 0).any())
+    active = c + reach[1:] >= 0
+    if recovery:  # the objective dropped: a violated constraint asks for the ball's largest decrease
+        indices = 1 + np.flatnonzero(active)
+        targets = np.where(c > 0, reach[1:], np.minimum(c, reach[1:]))[active]
+    else:
+        indices = np.concatenate([[0], 1 + np.flatnonzero(active)])
+        targets = np.concatenate([[reach[0]], c[active]])
+    lam = _nonnegative_qp(s[np.ix_(indices, indices)], targets)
+    least_kl = 0.5 * float(lam @ s[np.ix_(indices, indices)] @ lam)
+    scale = min(math.sqrt(max_kl / least_kl), 1.0) if least_kl > 0 else 0.0
+    step = -scale * (inverse_rows[:, indices] @ torch.as_tensor(lam, dtype=inverse_rows.dtype))
+    return TrustRegionStep(step, recovery, scale**2 * least_kl)
 
 
 def _nonnegative_qp(s: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -24,20 +24,23 @@ def test_every_ppo_preset_trains_on_the_toy_env_with_two_workers(algorithm, tmp_
         assert (kappa >= 0).all()
 
 
-@pytest.mark.parametrize("algorithm", ["cppo", "cvar_cpo", "sdac", "sdpo"])
+@pytest.mark.parametrize("algorithm", ["cppo", "cvar_cpo", "sdac", "sdpo", "srcpo"])
 def test_the_srcpo_repositorys_baselines_train_on_the_toy_env(algorithm, tmp_path):
-    # d = 0: every batch violates, so CPPO's and CVaR-CPO's lambda grows batch by batch, SDAC takes recovery steps
-    # and SDPO steps down its critic's CVaR.
+    # d = 0: every batch violates, so CPPO's and CVaR-CPO's lambda grows batch by batch, SDAC and SRCPO take
+    # recovery steps and SDPO steps down its critic's CVaR.
     summary = run(toy_config(tmp_path / "run", f"algorithm={algorithm}", "threshold=0.0", recipe="ppo_scvar"))
     assert summary["frames"] == 256
     if algorithm in ("cppo", "cvar_cpo"):
         _, lagrange = read_scalar(tmp_path / "run", "loss/lambda")
         _, risk = read_scalar(tmp_path / "run", "loss/risk")
         assert (risk > 0).all() and (np.diff(lagrange) > 0).all()
-    elif algorithm == "sdac":
+    elif algorithm in ("sdac", "srcpo"):
         _, recovery = read_scalar(tmp_path / "run", "loss/recovery")
         _, kl = read_scalar(tmp_path / "run", "loss/kl")
         assert (recovery == 1).all() and (kl <= 1.5e-3).all()
+        if algorithm == "srcpo":  # beta's range is [0, d]: 0 here
+            _, beta = read_scalar(tmp_path / "run", "loss/beta_mean_1")
+            assert (beta == 0).all()
     else:
         _, violated = read_scalar(tmp_path / "run", "loss/violated")
         _, risk = read_scalar(tmp_path / "run", "loss/risk")
@@ -115,6 +118,8 @@ def test_a_stop_during_the_last_batchs_epochs_collects_that_batch_again_on_resum
         (["algorithm=cvar_cpo", "loss.dual_signal=episode_cost"], "loss.dual_signal: no effect for algorithm=cvar_cpo"),
         (["algorithm=sdac", "loss.clip_epsilon=0.1"], "loss.clip_epsilon: no effect for algorithm=sdac (its policy"),
         (["algorithm=cppo", "loss.alpha=1.5"], "loss.alpha=1.5 must be"),
+        (["algorithm=srcpo", "loss.entropy_coeff=0.01"], "loss.entropy_coeff: no effect for algorithm=srcpo (its"),
+        (["algorithm=srcpo", "loss.alpha=1.0"], "loss.alpha=1.0 must be in (0, 1) for srcpo"),
     ],
 )
 def test_options_the_srcpo_baselines_do_not_read_are_refused_before_work(tmp_path, overrides, expected):
@@ -128,5 +133,5 @@ def test_the_srcpo_baselines_read_their_tail_level():
     from torchrl_scvar.training.config import ignored_option
 
     config = {"loss": {"dual": None, "dual_signal": "states"}}
-    for name in ("cppo", "cvar_cpo", "sdac", "sdpo"):
+    for name in ("cppo", "cvar_cpo", "sdac", "sdpo", "srcpo"):
         assert ignored_option("loss.alpha", name, PPO_ALGORITHMS[name], config) is None

@@ -27,6 +27,7 @@ from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 from torchrl_scvar.objectives.sdac import SDACLoss
 from torchrl_scvar.objectives.sdpo import SDPOLoss
+from torchrl_scvar.objectives.srcpo import SRCPOLoss
 
 __all__ = [
     "ALGORITHMS",
@@ -53,6 +54,7 @@ __all__ = [
     "SafeSACLoss",
     "SDACLoss",
     "SDPOLoss",
+    "SRCPOLoss",
     "StatewiseLagrange",
     "ScalarCostCritic",
     "TaskConstraint",

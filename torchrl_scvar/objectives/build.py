@@ -38,6 +38,7 @@ from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 from torchrl_scvar.objectives.sdac import SDACLoss
 from torchrl_scvar.objectives.sdpo import SDPOLoss
+from torchrl_scvar.objectives.srcpo import SRCPOLoss, cvar_spectrum
 from torchrl_scvar.risk import (
     CVaRBound,
     Expectation,
@@ -306,12 +307,14 @@ def make_safe_ppo_loss(
     cost_limit: float | None = None,
     options: ConstraintOptions | None = None,
     ppo_kwargs: dict | None = None,
-) -> SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss | SDACLoss:
+) -> SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss | SDACLoss | SRCPOLoss:
     """The loss of a PPO preset, its value estimator GAE(gamma, gae_lambda): :class:`SafePPOLoss` (``ppo``,
     ``ppo_lag``, ``cvar_ppo``, ``gmm_sppo``; the cost critic is over states), :class:`CPPOLoss` (``cppo``) or
     :class:`CVaRCPOLoss` (``cvar_cpo``), whose environment writes ``discounted_episode_cost``, or
     :class:`SDPOLoss` (``sdpo``; the cost critic reads the state and the policy's ``loc`` and ``scale``), or
-    :class:`SDACLoss` (``sdac``; ``value_network`` is then a Q(s, a) network and ``ppo_kwargs`` do not apply).
+    :class:`SDACLoss` (``sdac``; ``value_network`` is then a Q(s, a) network and ``ppo_kwargs`` do not apply), or
+    :class:`SRCPOLoss` (``srcpo``; as SDAC's, with the actor and Q network over ``"beta_observation"``, the
+    observation with the spectral risk's ``M`` dual variables appended: ``observation_dim + M`` inputs).
     ``threshold`` (d) and ``options`` as in :func:`make_safe_sac_loss`; ``dual_signal`` and ``cost_limit`` are
     SafePPOLoss's.
 
@@ -362,15 +365,28 @@ def make_safe_ppo_loss(
             in_keys=("observation", "loc", "scale"),
         )
         loss = SDPOLoss(actor_network, value_network, constraint, **ppo_kwargs or {})
-    elif spec.policy_step == "trust_region":
+    elif spec.trust_region:
         if ppo_kwargs:
             raise ValueError(
                 f"{algorithm!r} takes a trust-region step, not PPO's clipped surrogate: ppo_kwargs "
                 f"{sorted(ppo_kwargs)} do not apply."
             )
         action_dim = actor_network.spec["action"].shape[-1]
-        constraint = make_constraint(algorithm, observation_dim + action_dim, threshold, gamma=gamma, options=options)
-        return SDACLoss(actor_network, value_network, constraint, gamma=gamma)
+        if spec.policy_step == "trust_region":
+            constraint = make_constraint(
+                algorithm, observation_dim + action_dim, threshold, gamma=gamma, options=options
+            )
+            return SDACLoss(actor_network, value_network, constraint, gamma=gamma)
+        num_betas = len(cvar_spectrum(spec.alpha if options.alpha is None else options.alpha)[0])
+        constraint = make_constraint(
+            algorithm,
+            observation_dim + num_betas + action_dim,
+            threshold,
+            gamma=gamma,
+            options=options,
+            in_keys=("beta_observation", "action"),
+        )
+        return SRCPOLoss(actor_network, value_network, constraint, gamma=gamma)
     elif spec.policy_step == "cvar_cpo":
         constraint = make_constraint(
             algorithm, observation_dim, threshold, gamma=gamma, options=options, in_keys=("observation",)

@@ -46,11 +46,10 @@ say where it stands.
 
 PPO presets (:data:`PPO_ALGORITHMS`, cost critics over states, :mod:`~torchrl_scvar.objectives.safe_ppo`): ``ppo``,
 ``ppo_lag`` (scalar value, expectation), ``cvar_ppo`` (Gaussian critic, Gaussian CVaR), ``gmm_sppo`` (GMM critic,
-SCVaR), and four of the paper's PPO-family baselines as the SRCPO repository implements them, each with its own
-policy step: ``cppo`` (:mod:`~torchrl_scvar.objectives.cppo`), ``cvar_cpo`` (:mod:`~torchrl_scvar.objectives.cvar_cpo`)
-``sdac`` (:mod:`~torchrl_scvar.objectives.sdac`) and ``sdpo`` (:mod:`~torchrl_scvar.objectives.sdpo`), each at the
-reference's alpha 0.25. SRCPO is not a preset yet
-(:class:`~torchrl_scvar.objectives.QuantileCostCritic` and :mod:`torchrl_scvar.trust_region` are pieces of theirs).
+SCVaR), and the paper's five PPO-family baselines as the SRCPO repository implements them, each with its own
+policy step: ``cppo`` (:mod:`~torchrl_scvar.objectives.cppo`), ``cvar_cpo`` (:mod:`~torchrl_scvar.objectives.cvar_cpo`),
+``sdac`` (:mod:`~torchrl_scvar.objectives.sdac`), ``sdpo`` (:mod:`~torchrl_scvar.objectives.sdpo`) and ``srcpo``
+(:mod:`~torchrl_scvar.objectives.srcpo`), each at the reference's alpha 0.25.
 """
 
 from __future__ import annotations
@@ -91,7 +90,7 @@ TAIL_RISKS = (
 )
 """The risks with a tail level alpha."""
 ACTOR_RISKS = ("constraint", *RISKS)
-POLICY_STEPS = ("penalty", "cppo", "cvar_cpo", "log_barrier", "trust_region")
+POLICY_STEPS = ("penalty", "cppo", "cvar_cpo", "log_barrier", "trust_region", "spectral_trust_region")
 """What the actor's step may follow: the constraint's own risk, or another measure (:class:`SteeredRisk`)."""
 
 
@@ -116,7 +115,8 @@ class Algorithm:
     policy_step: str = "penalty"
     """How the constraint enters the policy's step (:data:`POLICY_STEPS`): ``"penalty"``, a multiplier times the
     risk (every SAC preset; the PPO recipe's :class:`SafePPOLoss`), ``"cppo"`` (:class:`CPPOLoss`), ``"cvar_cpo"``
-    (:class:`CVaRCPOLoss`), ``"log_barrier"`` (:class:`SDPOLoss`) or ``"trust_region"`` (:class:`SDACLoss`)."""
+    (:class:`CVaRCPOLoss`), ``"log_barrier"`` (:class:`SDPOLoss`), ``"trust_region"`` (:class:`SDACLoss`) or
+    ``"spectral_trust_region"`` (:class:`SRCPOLoss`)."""
 
     @property
     def constrained(self) -> bool:
@@ -125,7 +125,12 @@ class Algorithm:
     @property
     def reads_discounted_cost(self) -> bool:
         """Whether its loss reads each episode's discounted cost so far (``make_env(..., cost_discount=gamma)``)."""
-        return self.policy_step in ("cppo", "cvar_cpo")
+        return self.policy_step in ("cppo", "cvar_cpo", "spectral_trust_region")
+
+    @property
+    def trust_region(self) -> bool:
+        """Whether its policy step is a trust-region step on a Q(s, a) critic, not PPO's clipped surrogate."""
+        return self.policy_step in ("trust_region", "spectral_trust_region")
 
 
 # gmm_ssac_plus's fixes of the toy study (ours), which gmm_ssac_measured keeps.
@@ -267,6 +272,15 @@ PPO_ALGORITHMS: dict[str, Algorithm] = {
         "quantile_cvar",
         alpha=0.25,
         policy_step="log_barrier",
+    ),
+    "srcpo": Algorithm(
+        "SRCPO (the SRCPO repository's): SDAC's critics and trust region with beta-conditioned actor and critics, "
+        "the spectral risk (CVaR_alpha) in its dual form at beta, and beta's truncated-Normal law learned by an "
+        "outer step",
+        "quantile",
+        "quantile_cvar",
+        alpha=0.25,
+        policy_step="spectral_trust_region",
     ),
 }
 

@@ -136,6 +136,11 @@ def validate_config(config: Mapping, recipe: Recipe, overrides: Sequence[str] = 
     loss = _get(config, "loss")
     if algorithm in PPO_ALGORITHMS and loss.get("dual") == "statewise" and loss.get("dual_signal") != "states":
         problems.append(f"loss.dual=statewise needs loss.dual_signal=states (got {loss['dual_signal']!r})")
+    if algorithm in PPO_ALGORITHMS and PPO_ALGORITHMS[algorithm].policy_step == "spectral_trust_region":
+        if loss.get("alpha") is not None and not 0 < loss["alpha"] < 1:
+            problems.append(
+                f"loss.alpha={loss['alpha']} must be in (0, 1) for {algorithm} (its spectrum is CVaR_alpha)"
+            )
     if _get(config, "compile.cudagraphs") is True and not str(_get(config, "device")).startswith("cuda"):
         problems.append("compile.cudagraphs=true needs device=cuda (CUDA graphs capture GPU work)")
     preset = recipe.algorithms.get(algorithm)
@@ -228,7 +233,7 @@ def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -
         return "it has no cost constraint"
     if algorithm.policy_step != "penalty" and key in MULTIPLIER_KEYS + (() if algorithm.cost_critic else CRITIC_KEYS):
         return f"its policy step, {algorithm.policy_step}, learns no multiplier by gradient and no other critic"
-    if algorithm.policy_step == "trust_region" and key in PPO_CLIP_KEYS:
+    if algorithm.trust_region and key in PPO_CLIP_KEYS:
         return "its policy step is a trust-region step, not PPO's clipped surrogate"
     option = option_keys().get(key)
     if option is None or (name in PPO_ALGORITHMS and key == "loss.dual_signal"):  # SafePPOLoss's own signal

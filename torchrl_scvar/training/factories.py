@@ -33,9 +33,11 @@ from torchrl_scvar.objectives import (
     SafeSACLoss,
     SDACLoss,
     SDPOLoss,
+    SRCPOLoss,
     make_safe_ppo_loss,
     make_safe_sac_loss,
 )
+from torchrl_scvar.objectives.srcpo import cvar_spectrum
 
 if TYPE_CHECKING:
     from torchrl_scvar.training.settings import Settings
@@ -94,15 +96,26 @@ def make_sac_loss(settings: Settings, env: EnvBase) -> tuple[SafeSACLoss, torch.
 
 def make_ppo_loss(
     settings: Settings, env: EnvBase
-) -> tuple[SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss | SDACLoss, torch.nn.Module]:
+) -> tuple[SafePPOLoss | CPPOLoss | CVaRCPOLoss | SDPOLoss | SDACLoss | SRCPOLoss, torch.nn.Module]:
     """The PPO preset's loss (:func:`~torchrl_scvar.objectives.make_safe_ppo_loss`, with its networks, sized for
-    ``env``) and the actor that collects data (recording its log-probabilities)."""
+    ``env``) and the actor that collects data (recording its log-probabilities; SRCPO's writes its current beta
+    first, :meth:`~torchrl_scvar.objectives.SRCPOLoss.acting_policy`)."""
     config, loss_config = settings.config, settings.config["loss"]
     observation_dim = env.observation_spec["observation"].shape[-1]
-    actor = make_actor(observation_dim, env.action_spec_unbatched, settings.hidden, return_log_prob=True)
-    trust_region = PPO_ALGORITHMS[config["algorithm"]].policy_step == "trust_region"
-    if trust_region:  # SDAC's reward critic is Q(s, a), and its policy step not PPO's surrogate
-        critic = make_qvalue(observation_dim, env.action_spec_unbatched.shape[-1], settings.hidden)
+    preset = PPO_ALGORITHMS[config["algorithm"]]
+    trust_region = preset.trust_region
+    if preset.policy_step == "spectral_trust_region":  # SRCPO's networks read its risk's dual variables too
+        num_betas = len(cvar_spectrum(settings.constraint.alpha or preset.alpha)[0])
+        network_input = {"observation_key": "beta_observation"}
+    else:
+        num_betas, network_input = 0, {}
+    actor = make_actor(
+        observation_dim + num_betas, env.action_spec_unbatched, settings.hidden, return_log_prob=True, **network_input
+    )
+    if trust_region:  # SDAC's and SRCPO's reward critic is Q(s, a), and their policy step not PPO's surrogate
+        critic = make_qvalue(
+            observation_dim + num_betas, env.action_spec_unbatched.shape[-1], settings.hidden, **network_input
+        )
     else:
         critic = make_value(observation_dim, settings.hidden)
     surrogate = {
@@ -124,7 +137,7 @@ def make_ppo_loss(
         options=settings.constraint,
         ppo_kwargs=None if trust_region else surrogate,
     )
-    return loss, actor
+    return loss, loss.acting_policy(actor) if isinstance(loss, SRCPOLoss) else actor
 
 
 def make_optimizer(config: Mapping, loss: SafeSACLoss | SafePPOLoss) -> torch.optim.Adam:
