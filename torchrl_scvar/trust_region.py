@@ -125,13 +125,7 @@ def constrained_trust_region_step(
         cg_iterations: conjugate-gradient steps per solve.
         recovery_margin: SDAC's ``zeta``: added to the violations of a recovery step.
     """
-    if not max_kl > 0:
-        raise ValueError(f"max_kl must be > 0; got {max_kl}.")
-    if len(constraint_gradients) != len(violations) or not constraint_gradients:
-        raise ValueError(
-            f"constraint_gradients and violations must list the same constraints, at least one; got "
-            f"{len(constraint_gradients)} and {len(violations)}."
-        )
+    _check_step_inputs(constraint_gradients, violations, max_kl)
 
     def solve(vector: Tensor) -> Tensor:
         return conjugate_gradient(fisher_product, vector, cg_iterations)
@@ -181,13 +175,7 @@ def multi_target_trust_region_step(
         max_kl: the KL radius, > 0.
         cg_iterations: conjugate-gradient steps per solve.
     """
-    if not max_kl > 0:
-        raise ValueError(f"max_kl must be > 0; got {max_kl}.")
-    if len(constraint_gradients) != len(violations) or not constraint_gradients:
-        raise ValueError(
-            f"constraint_gradients and violations must list the same constraints, at least one; got "
-            f"{len(constraint_gradients)} and {len(violations)}."
-        )
+    _check_step_inputs(constraint_gradients, violations, max_kl)
     rows = torch.stack([-gradient, *constraint_gradients], dim=-1)  # [P, 1 + m]: the objective's row is -g
     inverse_rows = torch.stack([conjugate_gradient(fisher_product, row, cg_iterations) for row in rows.T], dim=-1)
     s = (rows.T @ inverse_rows).double().numpy()
@@ -208,6 +196,16 @@ def multi_target_trust_region_step(
     scale = min(math.sqrt(max_kl / least_kl), 1.0) if least_kl > 0 else 0.0
     step = -scale * (inverse_rows[:, indices] @ torch.as_tensor(lam, dtype=inverse_rows.dtype))
     return TrustRegionStep(step, recovery, scale**2 * least_kl)
+
+
+def _check_step_inputs(constraint_gradients: Sequence[Tensor], violations: Sequence[float], max_kl: float) -> None:
+    if not max_kl > 0:
+        raise ValueError(f"max_kl must be > 0; got {max_kl}.")
+    if len(constraint_gradients) != len(violations) or not constraint_gradients:
+        raise ValueError(
+            f"constraint_gradients and violations must list the same constraints, at least one; got "
+            f"{len(constraint_gradients)} and {len(violations)}."
+        )
 
 
 def _nonnegative_qp(s: np.ndarray, c: np.ndarray) -> np.ndarray:

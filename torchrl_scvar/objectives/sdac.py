@@ -26,7 +26,7 @@ from torchrl_scvar.objectives.constraint import CostConstraint
 from torchrl_scvar.objectives.cost_critics import QuantileCostCritic
 from torchrl_scvar.objectives.host import ConstraintHost
 from torchrl_scvar.risk import gaussian_cvar
-from torchrl_scvar.trust_region import constrained_trust_region_step, fisher_vector_product
+from torchrl_scvar.trust_region import TrustRegionStep, constrained_trust_region_step, fisher_vector_product
 
 __all__ = ["SDACLoss", "sdac_constraint"]
 
@@ -197,34 +197,50 @@ class SDACLoss(ConstraintHost, LossModule):
         quantiles = self._cost_critic_output(states, self.cost_critic_network_params.detach())
         risk = sdac_constraint(quantiles.get(self.constraint.cost_critic.out_keys[0]), self.alpha)
         kl = _normal_kl(old, current, self.tensor_keys).mean()
-        gradient = torch.cat([g.reshape(-1) for g in torch.autograd.grad(objective, leaves, retain_graph=True)])
-        risk_gradient = torch.cat([g.reshape(-1) for g in torch.autograd.grad(risk, leaves, retain_graph=True)])
         step = constrained_trust_region_step(
-            gradient,
-            [risk_gradient],
+            _flat_grad(objective, leaves),
+            [_flat_grad(risk, leaves)],
             [risk.item() - self.constraint.threshold],
             fisher_vector_product(kl, leaves, self.damping),
             self.max_kl,
             cg_iterations=self.cg_iterations,
             recovery_margin=self.recovery_margin,
         )
-        with torch.no_grad():
-            offset = 0
-            for leaf in leaves:
-                leaf.add_(step.step[offset : offset + leaf.numel()].view_as(leaf))
-                offset += leaf.numel()
-            _, moved = self._distribution(batch, params.detach())
-            self._last = {
-                "risk": risk.detach(),
-                "objective": objective.detach(),
-                "recovery": torch.tensor(float(step.recovery)),
-                "kl": _normal_kl(old, moved, self.tensor_keys).mean(),
-            }
+        self._take_step(batch, leaves, step, old, risk, objective)
+
+    @torch.no_grad()
+    def _take_step(
+        self,
+        batch: TensorDictBase,
+        leaves: list[Tensor],
+        step: TrustRegionStep,
+        old: TensorDictBase,
+        risk: Tensor,
+        objective: Tensor,
+    ) -> None:
+        """Move the actor's parameters ``leaves`` by the step and record it: the risk and objective before it, whether
+        it recovered, and the KL it moved the policy by from ``old`` (its ``loc`` and ``scale`` at the batch)."""
+        offset = 0
+        for leaf in leaves:
+            leaf.add_(step.step[offset : offset + leaf.numel()].view_as(leaf))
+            offset += leaf.numel()
+        _, moved = self._distribution(batch, self.actor_network_params.detach())
+        self._last.update(
+            risk=risk.detach(),
+            objective=objective.detach(),
+            recovery=torch.tensor(float(step.recovery)),
+            kl=_normal_kl(old, moved, self.tensor_keys).mean(),
+        )
 
     def diagnostics(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The last trust-region step's constraint value (``risk``), objective, whether it was a recovery step and
         the KL it moved the policy by."""
         return TensorDict(dict(self._last), [])
+
+
+def _flat_grad(value: Tensor, leaves: list[Tensor]) -> Tensor:
+    """The gradient ``[P]`` of the scalar ``value`` in ``leaves``, flattened; the graph is kept."""
+    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(value, leaves, retain_graph=True)])
 
 
 def _normal_kl(old: TensorDictBase, new: TensorDictBase, keys) -> Tensor:

@@ -32,7 +32,7 @@ from torch import Tensor, nn
 
 from torchrl_scvar.modules import TruncatedNormalSampler
 from torchrl_scvar.objectives.constraint import CostConstraint
-from torchrl_scvar.objectives.sdac import SDACLoss, _normal_kl
+from torchrl_scvar.objectives.sdac import SDACLoss, _flat_grad, _normal_kl
 from torchrl_scvar.risk import check_spectrum, spectral_risk_dual
 from torchrl_scvar.trust_region import fisher_vector_product, multi_target_trust_region_step
 
@@ -227,28 +227,15 @@ class SRCPOLoss(SDACLoss):
         discount = self.gamma ** batch.get(keys.episode_steps).to(quantiles.dtype)
         surrogate = srcpo_risk_surrogate(quantiles, spent, discount, betas, self.slopes) / (1 - self.gamma)
         kl = _normal_kl(old, current, keys).mean()
-        gradient = _flat_grad(objective, leaves)
-        risk_gradient = _flat_grad(surrogate, leaves)
         step = multi_target_trust_region_step(
-            gradient,
-            [risk_gradient],
+            _flat_grad(objective, leaves),
+            [_flat_grad(surrogate, leaves)],
             [risk.item() - self.constraint.threshold],
             fisher_vector_product(kl, leaves, self.damping),
             self.max_kl,
             cg_iterations=self.cg_iterations,
         )
-        with torch.no_grad():
-            offset = 0
-            for leaf in leaves:
-                leaf.add_(step.step[offset : offset + leaf.numel()].view_as(leaf))
-                offset += leaf.numel()
-            _, moved = self._distribution(batch, params.detach())
-            self._last.update(
-                risk=risk.detach(),
-                objective=objective.detach(),
-                recovery=torch.tensor(float(step.recovery)),
-                kl=_normal_kl(old, moved, keys).mean(),
-            )
+        self._take_step(batch, leaves, step, old, risk, objective)
 
     def _beta_step(self, batch: TensorDictBase) -> None:
         """One Adam step of beta's law on ``num_beta_samples`` draws at the batch's states and actions."""
@@ -299,7 +286,3 @@ class _BetaInput(nn.Module):
 def _per_state(delta: Tensor, batch: TensorDictBase) -> Tensor:
     """``delta`` ``[J, M]`` repeated over the batch's states: ``[J, B, M]``."""
     return delta.unsqueeze(-2).expand(delta.shape[0], batch.numel(), delta.shape[-1])
-
-
-def _flat_grad(value: Tensor, leaves: list[Tensor]) -> Tensor:
-    return torch.cat([g.reshape(-1) for g in torch.autograd.grad(value, leaves, retain_graph=True)])
