@@ -47,9 +47,10 @@ def test_the_srcpo_repositorys_baselines_train_on_the_toy_env(algorithm, tmp_pat
         assert (violated == 1).all() and np.isfinite(risk).all()
 
 
-def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
+@pytest.mark.parametrize("algorithm", ["gmm_sppo", "srcpo"])  # SRCPO's checkpoint holds beta, its law and its Adam
+def test_ppo_resumes_from_its_last_checkpoint(tmp_path, algorithm):
     run_dir = tmp_path / "run"
-    run(toy_config(run_dir, "algorithm=gmm_sppo", recipe="ppo_scvar"))
+    run(toy_config(run_dir, f"algorithm={algorithm}", recipe="ppo_scvar"))
     # As if the run had died after its checkpoint at 128 frames.
     shutil.rmtree(run_dir / "checkpoints" / f"{256:012d}")
     (run_dir / "checkpoints" / "latest").write_text(f"{128:012d}")
