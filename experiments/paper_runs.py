@@ -633,7 +633,8 @@ def _within(row: dict, limit: float) -> bool | None:
 
 def _verdict_cell(row: dict, limit: float) -> str:
     within = _within(row, limit)
-    return f"- ({len(row['group'])} seed)" if within is None else "yes" if within else "no"
+    seeds = len(row["group"])
+    return f"- ({seeds} seed{'s' if seeds > 1 else ''})" if within is None else "yes" if within else "no"
 
 
 def verdict(statistics_by_row: dict[str, dict], limit: float) -> list[str]:
