@@ -627,6 +627,11 @@ def multiplier_of(cell_dir: Path) -> str:
     return OmegaConf.select(config, "loss.dual_signal") or dict(preset.options).get("dual_signal", "critic")
 
 
+def _commits(group: list[dict]) -> str:
+    """The commits a row's cells ran on, short, each once."""
+    return ", ".join(sorted({summary.get("commit", "?")[:7] for summary in group}))
+
+
 def _within(row: dict, limit: float) -> bool | None:
     return within_limit(row["estimates"]["test_cost"], limit, len(row["group"]))
 
@@ -752,7 +757,7 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         "seeds each row shows the IQM and its 95% stratified-bootstrap interval (rliable). A row is within D when the",
         "upper end of its test-cost interval is at most D. Rows marked `old` ran before this protocol: 5 episodes",
         "per evaluation, no stochastic evaluation and no fall rate (their last 3 evaluations and training cost are",
-        "shown); the grid of the next round replaces them.",
+        "shown); the grid of the next round replaces them. `commits` names the commits a row's cells ran on.",
         "",
     ]
     pending = [cell.name for cell in GRID.cells if not (results / cell.name / "summary.json").is_file()]
@@ -770,8 +775,8 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         lines += [
             "| algorithm | multiplier | seeds | protocol | test return | test cost | training policy's test cost |"
             " training episodes' cost, last quarter | fall rate | evaluations over D | within D |"
-            " train frames/s | wall hours per run |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            " train frames/s | wall hours per run | commits |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for label, row in by_row.items():
             group, estimates = row["group"], row["estimates"]
@@ -784,7 +789,7 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
                 f"| {_interval(estimates.get('train_cost'))} | {_interval(fall, 2)} "
                 f"| {100 * statistics.mean(row['values']['evaluations_over_limit']):.0f}% "
                 f"| {_verdict_cell(row, limit)} "
-                f"| {f'{statistics.mean(fps):.1f}' if fps else '-'} | {_wall_hours(group)} |"
+                f"| {f'{statistics.mean(fps):.1f}' if fps else '-'} | {_wall_hours(group)} | {_commits(group)} |"
             )
         lines += ["", *verdict(by_row, limit), "", *reading(by_row, limit, results), *longer_budget(rows), ""]
     if summaries:
