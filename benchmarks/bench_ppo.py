@@ -18,6 +18,7 @@ from torchrl.objectives import SoftUpdate
 from benchmarks._timing import describe_machine, paired_ratios, random_transitions
 from torchrl_scvar.modules import make_actor, make_qvalue, make_value
 from torchrl_scvar.objectives import PPO_ALGORITHMS, ConstraintOptions, make_safe_ppo_loss, task_constraint
+from torchrl_scvar.objectives.srcpo import CVAR_NUM_BETAS
 from torchrl_scvar.utils import command_line, configure_cpu_allocator
 
 OBSERVATION_DIM, ACTION_DIM = 11, 3
@@ -35,7 +36,7 @@ def make_ppo_case(
     spec = Bounded(-torch.ones(ACTION_DIM), torch.ones(ACTION_DIM), (ACTION_DIM,))
     preset = PPO_ALGORITHMS[algorithm]
     # SRCPO's networks read its CVaR's dual variable beside the observation.
-    num_betas = 1 if preset.policy_step == "spectral_trust_region" else 0
+    num_betas = CVAR_NUM_BETAS if preset.policy_step == "spectral_trust_region" else 0
     network_input = {"observation_key": "beta_observation"} if num_betas else {}
     actor = make_actor(OBSERVATION_DIM + num_betas, spec, return_log_prob=True, **network_input)
     loss = make_safe_ppo_loss(

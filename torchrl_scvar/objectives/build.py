@@ -38,7 +38,7 @@ from torchrl_scvar.objectives.safe_ppo import DUAL_SIGNALS, SafePPOLoss
 from torchrl_scvar.objectives.safe_sac import SafeSACLoss
 from torchrl_scvar.objectives.sdac import SDACLoss
 from torchrl_scvar.objectives.sdpo import SDPOLoss
-from torchrl_scvar.objectives.srcpo import SRCPOLoss, cvar_spectrum
+from torchrl_scvar.objectives.srcpo import CVAR_NUM_BETAS, SRCPOLoss
 from torchrl_scvar.risk import (
     CVaRBound,
     Expectation,
@@ -377,10 +377,9 @@ def make_safe_ppo_loss(
                 algorithm, observation_dim + action_dim, threshold, gamma=gamma, options=options
             )
             return SDACLoss(actor_network, value_network, constraint, gamma=gamma)
-        num_betas = len(cvar_spectrum(spec.alpha if options.alpha is None else options.alpha)[0])
         constraint = make_constraint(
             algorithm,
-            observation_dim + num_betas + action_dim,
+            observation_dim + CVAR_NUM_BETAS + action_dim,
             threshold,
             gamma=gamma,
             options=options,

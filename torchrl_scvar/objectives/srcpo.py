@@ -36,7 +36,10 @@ from torchrl_scvar.objectives.sdac import SDACLoss, _flat_grad, _normal_kl
 from torchrl_scvar.risk import check_spectrum, spectral_risk_dual
 from torchrl_scvar.trust_region import fisher_vector_product, multi_target_trust_region_step
 
-__all__ = ["SRCPOLoss", "cvar_spectrum", "srcpo_risk_surrogate"]
+__all__ = ["CVAR_NUM_BETAS", "SRCPOLoss", "cvar_spectrum", "srcpo_risk_surrogate"]
+
+CVAR_NUM_BETAS = 1
+"""The dual variables of a CVaR spectrum (one level: :func:`cvar_spectrum`), the inputs the presets' networks add."""
 
 
 def cvar_spectrum(alpha: float) -> tuple[tuple[float], tuple[float, float]]:

@@ -37,7 +37,7 @@ from torchrl_scvar.objectives import (
     make_safe_ppo_loss,
     make_safe_sac_loss,
 )
-from torchrl_scvar.objectives.srcpo import cvar_spectrum
+from torchrl_scvar.objectives.srcpo import CVAR_NUM_BETAS
 
 if TYPE_CHECKING:
     from torchrl_scvar.training.settings import Settings
@@ -105,7 +105,7 @@ def make_ppo_loss(
     preset = PPO_ALGORITHMS[config["algorithm"]]
     trust_region = preset.trust_region
     if preset.policy_step == "spectral_trust_region":  # SRCPO's networks read its risk's dual variables too
-        num_betas = len(cvar_spectrum(settings.constraint.alpha or preset.alpha)[0])
+        num_betas = CVAR_NUM_BETAS
         network_input = {"observation_key": "beta_observation"}
     else:
         num_betas, network_input = 0, {}
