@@ -19,6 +19,7 @@ loss:
   normalize_actor: null    # divide the actor's loss by 1 + its coefficient (OmniSafe, FSRL, SafePO); null: the preset's
   nonnegative_target: null # clamp a TD cost critic's bootstrapped cost-to-go at 0 (ours); null: the preset's, else on exactly with a measured dual_signal
   actor_risk: null         # the risk whose gradient the actor follows while the dual reads the preset's: constraint (the paper) or a risk name, e.g. mixture_cvar or cvar_bound (the CVaR bound at d); null: the preset's (gmm_ssac_measured: cvar_bound)
+  measured_actor_risk: null # a measured lambda beside kappa(s): the risk whose gradient lambda's share of the penalty follows (kappa(s)'s: actor_risk); null: the preset's (gmm_ssac_measured: expectation), else actor_risk's
 
 collector:
   init_random_frames: 5000 # warm-up frames with uniform random actions (no updates)

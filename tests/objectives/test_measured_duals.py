@@ -141,6 +141,38 @@ def test_with_a_statewise_dual_the_coefficient_is_lambda_plus_kappa_s():
     assert loss.constraint.measured.raw in parameters and len(parameters) > 1  # kappa(s) still learns
 
 
+def test_lambdas_share_follows_the_expected_cost_where_the_bound_at_d_is_flat():
+    # A critic that reads every action below d (it under-reads the realized cost): the CVaR bound at d has no
+    # slope in the action, so a lambda on the measured episodes needs a direction of its own, the expected cost.
+    loss = make_loss("gmm_ssac_measured", cost_limit=1.0, dual_warmup=0)
+    constraint = loss.constraint
+    assert type(constraint.measured_risk).__name__ == "Expectation"
+    with torch.no_grad():
+        constraint.measured.raw.fill_(2.0)
+    observation = make_batch().get("observation")[:4]
+    action = torch.linspace(-0.5, 0.5, 4, dtype=torch.float64, requires_grad=True)
+    d = constraint.threshold
+    loc = torch.stack([0.1 * d * (1 + action), 0.2 * d * (1 + action)], -1)  # grows with the action
+    scale = torch.full_like(loc, 1e-3 * d)
+    weight = torch.tensor([[0.7, 0.3]], dtype=torch.float64).expand(4, 2)
+    penalty, coefficient, risk_policy = constraint.actor_penalty((loc, scale, weight), torch.zeros(4), observation)
+    kappa = constraint.kappa(observation).double()
+    mean = (weight * loc).sum(-1)
+    torch.testing.assert_close(penalty, 2.0 * mean + kappa * risk_policy, rtol=1e-12, atol=0)
+    torch.testing.assert_close(coefficient.double(), 2.0 + kappa)
+    (bound_slope,) = torch.autograd.grad(risk_policy.sum(), action, retain_graph=True)
+    (slope,) = torch.autograd.grad(penalty.sum(), action)
+    assert bound_slope.abs().max() == 0  # the bound at d: no mass above d, no direction
+    torch.testing.assert_close(slope, 2.0 * (0.7 * 0.1 + 0.3 * 0.2) * d * torch.ones(4, dtype=torch.float64))
+
+
+def test_measured_actor_risk_is_refused_where_no_measured_lambda_sits_beside_kappa_s():
+    with pytest.raises(ValueError, match="measured_risk steers a measured lambda's share"):
+        make_loss("gmm_ssac_plus", cost_limit=1.0, measured_actor_risk="expectation")
+    with pytest.raises(ValueError, match="measured_risk steers a measured lambda's share"):
+        make_loss("sac_pid", cost_limit=25.0, measured_actor_risk="expectation")
+
+
 @pytest.mark.parametrize(
     ("algorithm", "options", "clamped"),
     [

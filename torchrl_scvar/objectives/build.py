@@ -191,6 +191,11 @@ def make_constraint(
         adaptive_risk_level=spec.adaptive_risk_level,
         measured=_make_measured(algorithm, spec, options, alpha, cost_limit),
         normalize_actor=options.normalize_actor,
+        measured_risk=None
+        if options.measured_actor_risk is None
+        else make_risk(
+            options.measured_actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples, threshold=threshold
+        ),
     )
 
 

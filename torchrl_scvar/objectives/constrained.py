@@ -26,11 +26,11 @@ class ConstrainedLoss(ConstraintHost):
     ``actor_network_params`` (TD3, DDPG, ...): build the class with :func:`constrained`.
 
     The output is the base loss's, plus the constraint's terms (:meth:`ConstraintHost.constraint_terms`) and
-    ``actor_risk_weight``, and ``loss_actor`` gains ``coefficient * mean Risk(s, pi(s))`` (then divided by ``1 +
-    coefficient``, its batch mean for kappa(s), where the constraint's ``normalize_actor`` says so). The actor runs
-    once more on s (with gradient, for the penalty) and on s' (without, for the cost critic's bootstrap action) in
-    ``exploration_type``. Every target, the base's and the cost critic's, is a direct child, so one
-    ``SoftUpdate(loss)`` updates them all.
+    ``actor_risk_weight``, and ``loss_actor`` gains the mean of the constraint's penalty, ``coefficient * Risk(s,
+    pi(s))`` (:meth:`CostConstraint.actor_penalty`; then divided by ``1 + coefficient``, its batch mean for kappa(s),
+    where the constraint's ``normalize_actor`` says so). The actor runs once more on s (with gradient, for the penalty)
+    and on s' (without, for the cost critic's bootstrap action) in ``exploration_type``. Every target, the base's and
+    the cost critic's, is a direct child, so one ``SoftUpdate(loss)`` updates them all.
 
     Keyword Args:
         constraint: the constraint.
@@ -96,12 +96,11 @@ class ConstrainedLoss(ConstraintHost):
             risk_data = self.constraint.risk(*self.constraint.cost_critic.mixture(prediction.detach()))
         policy_input = tensordict.select(*self.cost_critic_network.in_keys, strict=False).copy()
         policy_input.set(action_key, self._act(tensordict))
-        coefficient = self.constraint.actor_risk_weight(risk_data, self._dual_observation(tensordict))
-        risk_policy = self.risk_of(policy_input)
-        # The base loss comes reduced: one divisor, exact for one kappa, the batch mean for kappa(s).
-        loss_actor = self.constraint.normalized_actor_loss(
-            out.get("loss_actor") + (coefficient * risk_policy).mean(), coefficient.mean()
+        penalty, coefficient, risk_policy = self.constraint.actor_penalty(
+            self.cost_distribution(policy_input, detach_params=True), risk_data, self._dual_observation(tensordict)
         )
+        # The base loss comes reduced: one divisor, exact for one kappa, the batch mean for kappa(s).
+        loss_actor = self.constraint.normalized_actor_loss(out.get("loss_actor") + penalty.mean(), coefficient.mean())
         out.set("loss_actor", loss_actor)
         terms = self.constraint_step(tensordict, next_action, prediction, risk_data, risk_policy)
         return out.update({**terms, "actor_risk_weight": coefficient.mean()})

@@ -76,6 +76,14 @@ class CostConstraint(nn.Module):
             carries; kappa(s), learning from the critic as before, adds where the critic sees no feasible action.
         normalize_actor: divide the actor's loss by ``1 + coefficient`` (OmniSafe, FSRL and SafePO do, so that a
             large multiplier does not blow up the actor's step).
+        measured_risk: with a measured multiplier beside kappa(s) (``dual="statewise"``), the measure whose
+            gradient lambda's share of the penalty follows: the actor's penalty is then ``lambda *
+            measured_risk(s, pi(s)) + kappa(s) * Risk(s, pi(s))`` (:meth:`actor_penalty`). None: both shares
+            follow ``risk``. The two constraints ask different things of the critic: kappa(s) holds the critic's
+            own Risk(s, a) <= d, so its share follows the critic's reading against d; lambda holds the measured
+            episodes under D, whose gradient in the action is that of the critic's expected cost-to-go, and it must
+            not vanish where the critic reads below d (a cost critic that under-reads the realized cost, as the
+            TD critics do here, reads below d where the episodes exceed D).
     """
 
     def __init__(
@@ -92,6 +100,7 @@ class CostConstraint(nn.Module):
         adaptive_risk_level: bool = False,
         measured: MeasuredMultiplier | None = None,
         normalize_actor: bool = False,
+        measured_risk: RiskMeasure | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(cost_critic, CostCritic):
@@ -121,6 +130,15 @@ class CostConstraint(nn.Module):
         if measured is not None and not isinstance(measured, MeasuredMultiplier):
             raise ValueError(f"measured must be a MeasuredMultiplier; got {type(measured).__name__}.")
         self.measured, self.normalize_actor = measured, bool(normalize_actor)
+        if measured_risk is not None:
+            if not isinstance(measured_risk, RiskMeasure):
+                raise ValueError(f"measured_risk must be a RiskMeasure; got {type(measured_risk).__name__}.")
+            if measured is None or dual != "statewise":
+                raise ValueError(
+                    "measured_risk steers a measured lambda's share of the penalty beside kappa(s): it needs "
+                    f"measured and dual='statewise' (got measured={type(measured).__name__}, dual={dual!r})."
+                )
+        self.measured_risk = measured_risk
 
     @property
     def out_keys(self) -> list[str]:
@@ -167,6 +185,29 @@ class CostConstraint(nn.Module):
             if self.dual == "batch":
                 coefficient = coefficient + self.augmented_scale * (risk_data.mean() - self.threshold)
             return coefficient.clamp_min(0) if self.nonnegative_coefficient else coefficient
+
+    def actor_penalty(
+        self,
+        mixture: tuple[Tensor, Tensor, Tensor],
+        risk_data: Tensor,
+        observation: Tensor | None = None,
+        risk_level: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """The actor's penalty at the cost distribution of its own actions, ``mixture`` ``(loc, scale, weight)``
+        ``[*batch, K]`` (with gradient to the action): ``(penalty, coefficient, risk_policy)``, the penalty
+        ``coefficient * Risk(s, pi(s))`` ``[*batch]`` (``lambda * measured_risk + kappa(s) * Risk`` with a
+        ``measured_risk``), the detached coefficient that divides the loss where ``normalize_actor`` asks
+        (:meth:`actor_risk_weight`), and ``Risk(s, pi(s))`` ``[*batch]`` itself, which a state-wise dual learns
+        from. ``risk_data``: the risk of the batch's own actions, detached."""
+        risk_policy = self.risk(*mixture, alpha=risk_level)
+        if self.measured_risk is None:
+            coefficient = self.actor_risk_weight(risk_data, observation)
+            return coefficient * risk_policy, coefficient, risk_policy
+        with torch.no_grad():
+            measured, kappa = self.measured().detach(), self.kappa(observation)
+        level = risk_level if self.measured_risk.uses_alpha else None
+        penalty = measured * self.measured_risk(*mixture, alpha=level) + kappa * risk_policy
+        return penalty, measured + kappa, risk_policy
 
     def normalized_actor_loss(self, actor_loss: Tensor, coefficient: Tensor) -> Tensor:
         """The penalised actor's loss divided by ``1 + coefficient`` where ``normalize_actor`` asks, else as it is;

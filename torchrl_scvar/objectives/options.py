@@ -24,7 +24,7 @@ from torchrl_scvar.modules import POSITIVE_MAPS
 from torchrl_scvar.objectives.constraint import DUALS, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import REGRESSIONS
 from torchrl_scvar.objectives.lagrange import MEASURED_SIGNALS
-from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, Algorithm
+from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, RISKS, Algorithm
 
 __all__ = [
     "OPTION_SCOPES",
@@ -75,6 +75,12 @@ OPTION_SCOPES: dict[str, Callable[[Algorithm, str, str], str | None]] = {
     ),
     "measured": lambda algorithm, dual, signal: (
         None if signal != "critic" else "it is a measured multiplier's, and loss.dual_signal is critic"
+    ),
+    "measured_statewise": lambda algorithm, dual, signal: (
+        None
+        if signal != "critic" and dual == "statewise"
+        else "it steers a measured lambda's share beside kappa(s), and loss.dual_signal is "
+        f"{signal}, loss.dual {dual} (with one multiplier: loss.actor_risk)"
     ),
 }
 """Which presets an option of :class:`ConstraintOptions` acts on: each scope's test takes the preset and its
@@ -154,6 +160,10 @@ class ConstraintOptions:
             the preset's risk (:class:`~torchrl_scvar.risk.SteeredRisk`): ``"constraint"`` (the preset's own risk,
             the paper) or a name of :data:`RISKS`, for a distributional cost critic (GMM or Gaussian); None: the
             preset's (``gmm_ssac_measured``: ``"cvar_bound"``, the CVaR bound at the threshold d).
+        measured_actor_risk: where a measured lambda sits beside kappa(s) (a measured ``dual_signal`` with
+            ``dual="statewise"``), the risk measure whose gradient lambda's share of the actor's penalty follows
+            (a name of :data:`RISKS`), kappa(s)'s share following ``actor_risk``; None: the preset's
+            (``gmm_ssac_measured``: ``"expectation"``), else ``actor_risk``'s (:class:`CostConstraint`).
     """
 
     alpha: float | None = _option(None, Number(0, 1, open_low=True, allow_none=True), "tail")
@@ -189,6 +199,7 @@ class ConstraintOptions:
     normalize_actor: bool | None = _option(None, Switch(allow_none=True))
     nonnegative_target: bool | None = _option(None, Switch(allow_none=True), "td_critic")
     actor_risk: str | None = _option(None, Choice(ACTOR_RISKS, allow_none=True), "distribution")
+    measured_actor_risk: str | None = _option(None, Choice(RISKS, allow_none=True), "measured_statewise")
 
     def __post_init__(self) -> None:
         for option in dataclasses.fields(self):

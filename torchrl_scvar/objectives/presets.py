@@ -18,7 +18,8 @@ gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
 gmm_ssac_plus      GMM          SCVaR + its excess over d        kappa(s), state-wise (ours; see below)
 gmm_ssac_measured  GMM          SCVaR + its excess over d        lambda (measured CVaR of episode costs) + kappa(s)
-                                (actor: the CVaR bound at d)
+                                (actor: lambda x the mean,
+                                kappa(s) x the CVaR bound at d)
 ================== ============ ================================ ==================================================
 
 Every constrained preset takes ``dual_signal`` (:class:`ConstraintOptions`): ``"critic"`` (the multiplier learns
@@ -27,15 +28,16 @@ cost of the last N finished training episodes (:class:`~torchrl_scvar.objectives
 ``"episode_cost"`` (OmniSafe's SAC-Lag), ``"pid"`` (the PID Lagrangian) or ``"episode_risk"`` (ours: the preset's
 risk measure read on the measured costs).
 
-``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with a measured multiplier
-lambda on the empirical CVaR_alpha of the last 10 training episodes' costs against D (``dual_signal=
-"episode_risk"``) beside the critic's kappa(s) (the actor's coefficient is ``lambda + kappa(s)``), the actor's
-step along the gradient of the mixture's CVaR bound at d (``actor_risk="cvar_bound"``, ``d + E[(G - d)_+] /
-alpha``: it sees the weight above d, which SCVaR ignores, and has no tail point that jumps, as the exact mixture
-CVaR's does where a mode's weight is near alpha; :class:`~torchrl_scvar.risk.SteeredRisk`), the actor's loss
-divided by 1 + coefficient, and SAC's entropy target at -2 per action dimension (TorchRL's -1 keeps the least
-risky policy a measurable distance inside the action bounds: docs/losses.md, "Why the actor ignored a capped
-multiplier").
+``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with a measured multiplier lambda on
+the empirical CVaR_alpha of the last 10 training episodes' costs against D (``dual_signal="episode_risk"``) beside the
+critic's kappa(s) (the actor's coefficient is ``lambda + kappa(s)``), kappa(s)'s share of the actor's penalty along the
+gradient of the mixture's CVaR bound at d (``actor_risk="cvar_bound"``, ``d + E[(G - d)_+] / alpha``: it sees the weight
+above d, which SCVaR ignores, and has no tail point that jumps, as the exact mixture CVaR's does where a mode's weight
+is near alpha; :class:`~torchrl_scvar.risk.SteeredRisk`), lambda's share along the gradient of the mixture's mean
+(``measured_actor_risk="expectation"``: the bound at d has no slope where the critic reads below d, as an under-reading
+critic does where the episodes exceed D), the actor's loss divided by 1 + coefficient, and SAC's entropy target at -2
+per action dimension (TorchRL's -1 keeps the least risky policy a measurable distance inside the action bounds:
+docs/losses.md, "Why the actor ignored a capped multiplier").
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
@@ -202,8 +204,9 @@ ALGORITHMS: dict[str, Algorithm] = {
     ),
     "gmm_ssac_measured": Algorithm(
         "ours, not the paper's: gmm_ssac_plus with a measured multiplier beside kappa(s) (lambda on the empirical "
-        "CVaR_alpha of the last 10 training episodes' costs against D; coefficient lambda + kappa(s)), the actor "
-        "stepping along the gradient of the mixture's CVaR bound at d, its loss divided by 1 + its coefficient, "
+        "CVaR_alpha of the last 10 training episodes' costs against D; coefficient lambda + kappa(s)), lambda's share "
+        "of the actor's penalty along the gradient of the mixture's mean, kappa(s)'s along the mixture's CVaR bound "
+        "at d, the actor's loss divided by 1 + its coefficient, "
         "SAC's entropy target -2 per action dimension",
         "gmm",
         "scvar",
@@ -213,6 +216,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             ("dual_signal", "episode_risk"),
             ("normalize_actor", True),
             ("actor_risk", "cvar_bound"),
+            ("measured_actor_risk", "expectation"),
         ),
         target_entropy_per_dim=-2.0,
     ),
@@ -230,6 +234,7 @@ PRESET_OPTIONS = {
     "dual_signal": "critic",
     "normalize_actor": False,
     "actor_risk": "constraint",
+    "measured_actor_risk": None,
     "nonnegative_target": None,
 }
 

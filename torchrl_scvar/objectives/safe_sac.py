@@ -132,11 +132,13 @@ class SafeSACLoss(ConstraintHost, SACLoss):
             critic_input.select(*self.qvalue_network.in_keys, strict=False), self._cached_detached_qvalue_params
         )
         min_qvalue = qvalue.get(self.tensor_keys.state_action_value).min(0)[0].squeeze(-1)
-        coefficient = constraint.actor_risk_weight(risk_data, self._dual_observation(tensordict))
-        risk_policy = self.risk_of(critic_input, risk_level)
-        loss_actor = constraint.normalized_actor_loss(
-            self._alpha * log_prob - (min_qvalue - coefficient * risk_policy), coefficient
+        penalty, coefficient, risk_policy = constraint.actor_penalty(
+            self.cost_distribution(critic_input, detach_params=True),
+            risk_data,
+            self._dual_observation(tensordict),
+            risk_level,
         )
+        loss_actor = constraint.normalized_actor_loss(self._alpha * log_prob - (min_qvalue - penalty), coefficient)
         loss_actor = self._reduce_loss(loss_actor, tensordict=tensordict, weights=weights)
         return loss_actor, {
             "log_prob": log_prob.detach(),

@@ -73,6 +73,7 @@ class Settings:
             dual_signal=options.dual_signal,
             normalize_actor=options.normalize_actor,
             actor_risk=options.actor_risk,
+            measured_actor_risk=options.measured_actor_risk,
             nonnegative_target=options.nonnegative_target if algorithm.cost_critic != "gmm" else None,
             augmented_scale=algorithm.augmented_scale if options.augmented_scale is None else options.augmented_scale,
             nonnegative_coefficient=(
