@@ -164,6 +164,9 @@ def test_lambdas_share_follows_the_expected_cost_where_the_bound_at_d_is_flat():
     (slope,) = torch.autograd.grad(penalty.sum(), action)
     assert bound_slope.abs().max() == 0  # the bound at d: no mass above d, no direction
     torch.testing.assert_close(slope, 2.0 * (0.7 * 0.1 + 0.3 * 0.2) * d * torch.ones(4, dtype=torch.float64))
+    # Inside the loss, one backward through every term (lambda's clamp happens in place between the reads).
+    out = loss(make_batch())
+    sum(value for key, value in out.items() if key.startswith("loss_")).backward()
 
 
 def test_measured_actor_risk_is_refused_where_no_measured_lambda_sits_beside_kappa_s():

@@ -204,7 +204,7 @@ class CostConstraint(nn.Module):
             coefficient = self.actor_risk_weight(risk_data, observation)
             return coefficient * risk_policy, coefficient, risk_policy
         with torch.no_grad():
-            measured, kappa = self.measured().detach(), self.kappa(observation)
+            measured, kappa = self.measured().detach().clone(), self.kappa(observation)
         level = risk_level if self.measured_risk.uses_alpha else None
         penalty = measured * self.measured_risk(*mixture, alpha=level) + kappa * risk_policy
         return penalty, measured + kappa, risk_policy
