@@ -227,6 +227,11 @@ def test_a_budget_that_ends_inside_the_warmup_is_refused_before_work(tmp_path):
         (["loss.dual_signal=episode_costs"], "loss.dual_signal='episode_costs' is not one of ['critic', 'episode_"),
         (["loss.dual_signal=pid", "loss.dual_window=0"], "loss.dual_window=0 must be >= 1"),
         (["loss.dual_signal=pid", "loss.dual_warmup_frames=-1"], "loss.dual_warmup_frames=-1 must be >= 0"),
+        (
+            ["algorithm=sac_pid", "loss.measured_actor_risk=expectation"],
+            "loss.measured_actor_risk: no effect for algorithm=sac_pid (it steers a measured lambda's share beside",
+        ),
+        (["algorithm=gmm_ssac_measured", "loss.measured_actor_risk=mean"], "loss.measured_actor_risk='mean' is not"),
     ],
 )
 def test_options_the_preset_does_not_read_are_refused_before_work(tmp_path, overrides, expected):
