@@ -20,6 +20,7 @@ loss:
   nonnegative_target: null # clamp a TD cost critic's bootstrapped cost-to-go at 0 (ours); null: the preset's, else on exactly with a measured dual_signal
   actor_risk: null         # the risk whose gradient the actor follows while the dual reads the preset's: constraint (the paper) or a risk name, e.g. mixture_cvar or cvar_bound (the CVaR bound at d); null: the preset's (gmm_ssac_measured: cvar_bound)
   measured_actor_risk: null # a measured lambda beside kappa(s): the risk whose gradient lambda's share of the penalty follows (kappa(s)'s: actor_risk); null: the preset's (gmm_ssac_measured: expectation), else actor_risk's
+  statewise_threshold: null # statewise: what kappa(s) holds each state's risk to: per_step (d, Eq. 19) or cost_limit (D: no state's tail cost-to-go above the episode's limit); null: the preset's (gmm_ssac_measured: cost_limit), else per_step
 
 collector:
   init_random_frames: 5000 # warm-up frames with uniform random actions (no updates)

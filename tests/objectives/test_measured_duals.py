@@ -169,6 +169,32 @@ def test_lambdas_share_follows_the_expected_cost_where_the_bound_at_d_is_flat():
     sum(value for key, value in out.items() if key.startswith("loss_")).backward()
 
 
+@pytest.mark.parametrize(("statewise_threshold", "held_to"), [("per_step", 2.5), ("cost_limit", 25.0)])
+def test_kappa_s_holds_each_states_risk_to_the_statewise_threshold(statewise_threshold, held_to):
+    # A burst of cost inside D reads above d: per_step raises kappa(s) there, cost_limit (D) lowers it.
+    loss = make_loss(
+        "gmm_ssac_measured", threshold=2.5, cost_limit=25.0, dual_warmup=0, statewise_threshold=statewise_threshold
+    )
+    constraint = loss.constraint
+    assert constraint.threshold == held_to
+    assert constraint.risk.value.excess_over == held_to and constraint.risk.direction.threshold == held_to
+    observation = make_batch().get("observation")[:8]
+    risk = torch.full((8,), 10.0)  # between d = 2.5 and D = 25
+    kappa_net = constraint.lagrange.network[-1].bias
+    constraint.lagrange.train()
+    constraint.lagrange.steps.fill_(1)
+    (gradient,) = torch.autograd.grad(constraint.dual_loss(risk, constraint.threshold, observation), kappa_net)
+    # Descent on f(s) (d - Risk): f rises where Risk > threshold, falls where below.
+    assert gradient.item() == pytest.approx(held_to - 10.0)
+
+
+def test_a_statewise_threshold_at_d_needs_a_statewise_dual_and_d():
+    with pytest.raises(ValueError, match="statewise_threshold='cost_limit' is the threshold of a state-wise"):
+        make_loss("gmm_ssac", statewise_threshold="cost_limit")
+    with pytest.raises(ValueError, match="statewise_threshold='cost_limit' holds every state's risk"):
+        make_loss("gmm_ssac_plus", statewise_threshold="cost_limit", cost_limit=None)
+
+
 def test_measured_actor_risk_is_refused_where_no_measured_lambda_sits_beside_kappa_s():
     with pytest.raises(ValueError, match="measured_risk steers a measured lambda's share"):
         make_loss("gmm_ssac_plus", cost_limit=1.0, measured_actor_risk="expectation")

@@ -232,6 +232,11 @@ def test_a_budget_that_ends_inside_the_warmup_is_refused_before_work(tmp_path):
             "loss.measured_actor_risk: no effect for algorithm=sac_pid (it steers a measured lambda's share beside",
         ),
         (["algorithm=gmm_ssac_measured", "loss.measured_actor_risk=mean"], "loss.measured_actor_risk='mean' is not"),
+        (
+            ["algorithm=gmm_ssac", "loss.statewise_threshold=cost_limit"],
+            "loss.statewise_threshold: no effect for algorithm=gmm_ssac (it is the state-wise multiplier's",
+        ),
+        (["algorithm=gmm_ssac_plus", "loss.statewise_threshold=D"], "loss.statewise_threshold='D' is not one of"),
     ],
 )
 def test_options_the_preset_does_not_read_are_refused_before_work(tmp_path, overrides, expected):

@@ -112,12 +112,14 @@ def make_constraint(
     """The :class:`CostConstraint` of a preset (``None`` for ``"sac"``), with a fresh cost critic network over
     ``in_features`` inputs unless ``cost_critic_network`` is given. ``options``: the preset's settings a user
     changes (default :class:`ConstraintOptions`); ``observation_dim``: the state-wise multiplier's input size
-    (needed for ``dual="statewise"``); ``cost_limit``: D, needed by a measured ``dual_signal``."""
+    (needed for ``dual="statewise"``); ``cost_limit``: D, needed by a measured ``dual_signal`` and by
+    ``statewise_threshold="cost_limit"``, where D replaces ``threshold`` as the constraint's threshold."""
     spec = check_algorithm(algorithm)
     if not spec.constrained:
         return None
     options = (ConstraintOptions() if options is None else options).for_preset(spec)
     alpha = spec.alpha if options.alpha is None else options.alpha
+    threshold = _statewise_threshold(options, threshold, cost_limit)
     risk = make_risk(
         spec.risk,
         alpha,
@@ -197,6 +199,23 @@ def make_constraint(
             options.measured_actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples, threshold=threshold
         ),
     )
+
+
+def _statewise_threshold(options: ConstraintOptions, threshold: float, cost_limit: float | None) -> float:
+    """The threshold the constraint holds its risk to: d, or D for ``statewise_threshold="cost_limit"``."""
+    if options.statewise_threshold == "per_step":
+        return threshold
+    if options.dual != "statewise":
+        raise ValueError(
+            f"statewise_threshold={options.statewise_threshold!r} is the threshold of a state-wise kappa(s); "
+            f"dual={options.dual!r} holds the batch's mean risk to d: use dual='statewise' or 'per_step'."
+        )
+    if cost_limit is None:
+        raise ValueError(
+            "statewise_threshold='cost_limit' holds every state's risk to the episodic limit D: pass cost_limit "
+            "(task_constraint(env, gamma).cost_limit for a known env)."
+        )
+    return check_nonnegative_number(cost_limit, "cost_limit")
 
 
 def _make_measured(algorithm: str, spec: Algorithm, options: ConstraintOptions, alpha, cost_limit):

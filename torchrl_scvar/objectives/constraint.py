@@ -24,9 +24,11 @@ from torchrl_scvar.objectives.cost_critics import CostCritic, GMMCostCritic
 from torchrl_scvar.objectives.lagrange import LagrangeMultiplier, MeasuredMultiplier, StatewiseLagrange
 from torchrl_scvar.risk import RiskMeasure, gaussian_cvar
 
-__all__ = ["DUALS", "CostConstraint", "discounted_threshold"]
+__all__ = ["DUALS", "STATEWISE_THRESHOLDS", "CostConstraint", "discounted_threshold"]
 
 DUALS = ("batch", "statewise", "initial")
+STATEWISE_THRESHOLDS = ("per_step", "cost_limit")
+"""What a state-wise kappa(s) holds Risk(s, a) to: the per-step threshold d (Eq. 19) or the episodic limit D."""
 
 
 def discounted_threshold(cost_limit: float, gamma: float, horizon: int) -> float:

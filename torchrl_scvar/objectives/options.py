@@ -21,7 +21,7 @@ from torchrl_scvar._validation import (
 from torchrl_scvar.envs import EnvInfo, env_info
 from torchrl_scvar.mixture import DEFAULT_MIN_SCALE, SAMPLING_METHODS
 from torchrl_scvar.modules import POSITIVE_MAPS
-from torchrl_scvar.objectives.constraint import DUALS, discounted_threshold
+from torchrl_scvar.objectives.constraint import DUALS, STATEWISE_THRESHOLDS, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import REGRESSIONS
 from torchrl_scvar.objectives.lagrange import MEASURED_SIGNALS
 from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, RISKS, Algorithm
@@ -164,6 +164,12 @@ class ConstraintOptions:
             ``dual="statewise"``), the risk measure whose gradient lambda's share of the actor's penalty follows
             (a name of :data:`RISKS`), kappa(s)'s share following ``actor_risk``; None: the preset's
             (``gmm_ssac_measured``: ``"expectation"``), else ``actor_risk``'s (:class:`CostConstraint`).
+        statewise_threshold: what kappa(s) holds the critic's Risk(s, a) to, state by state (``dual="statewise"``):
+            ``"per_step"``, the per-step threshold d of Eq. 19 (the paper's d, every state's average share of D), or
+            ``"cost_limit"``, D itself: no state's tail cost-to-go may exceed the whole episode's limit, which a
+            policy within D never needs (docs/losses.md, "The state-wise threshold"); None: the preset's
+            (``gmm_ssac_measured``: ``"cost_limit"``), else ``"per_step"``. The same threshold sets SCVaR's excess
+            and the CVaR bound of ``actor_risk``.
     """
 
     alpha: float | None = _option(None, Number(0, 1, open_low=True, allow_none=True), "tail")
@@ -200,6 +206,7 @@ class ConstraintOptions:
     nonnegative_target: bool | None = _option(None, Switch(allow_none=True), "td_critic")
     actor_risk: str | None = _option(None, Choice(ACTOR_RISKS, allow_none=True), "distribution")
     measured_actor_risk: str | None = _option(None, Choice(RISKS, allow_none=True), "measured_statewise")
+    statewise_threshold: str | None = _option(None, Choice(STATEWISE_THRESHOLDS, allow_none=True), "statewise")
 
     def __post_init__(self) -> None:
         for option in dataclasses.fields(self):

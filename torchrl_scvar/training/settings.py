@@ -74,6 +74,7 @@ class Settings:
             normalize_actor=options.normalize_actor,
             actor_risk=options.actor_risk,
             measured_actor_risk=options.measured_actor_risk,
+            statewise_threshold=options.statewise_threshold if options.dual == "statewise" else None,
             nonnegative_target=options.nonnegative_target if algorithm.cost_critic != "gmm" else None,
             augmented_scale=algorithm.augmented_scale if options.augmented_scale is None else options.augmented_scale,
             nonnegative_coefficient=(
