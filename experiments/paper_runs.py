@@ -167,7 +167,7 @@ def _ppo_task_cells(env: str, frames: int, seeds=(0, 1, 2)) -> list[Cell]:
 
 GRID = Grid(
     (
-        *_task_cells("HopperVelocity", 100_000),
+        *_task_cells("HopperVelocity", 100_000, seeds=range(5)),
         *_task_cells("AntVelocity", 100_000),
         *_task_cells("SafetyCarCircle1", 100_000),
         # 245 PPO batches of 2048 frames: ~45 minutes a run at CarGoal1's ~180 frames/s here.

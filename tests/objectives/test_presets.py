@@ -160,14 +160,16 @@ def test_actor_risk_is_checked_where_it_enters():
         )
 
 
-def test_gmm_ssac_measured_steers_its_actor_by_the_cvar_bound_at_d(tmp_path):
+def test_gmm_ssac_measured_steers_its_actor_by_the_cvar_bound_at_the_cost_limit(tmp_path):
     settings = resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac_measured"))
     assert settings.resolved()["actor_risk"] == "cvar_bound"
+    assert settings.resolved()["statewise_threshold"] == "cost_limit"
     from torchrl_scvar.envs import make_env
     from torchrl_scvar.risk import CVaRBound
     from torchrl_scvar.training.factories import make_sac_loss
 
     loss, _ = make_sac_loss(settings, make_env("RiskToy"))
     direction = loss.constraint.risk.direction
-    assert isinstance(direction, CVaRBound) and direction.threshold == settings.threshold
+    assert isinstance(direction, CVaRBound) and direction.threshold == settings.cost_limit
+    assert loss.constraint.threshold == settings.cost_limit
     assert resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac")).resolved()["actor_risk"] == "constraint"
