@@ -188,7 +188,7 @@ def test_kappa_s_holds_each_states_risk_to_the_statewise_threshold(statewise_thr
     assert gradient.item() == pytest.approx(held_to - 10.0)
 
 
-def test_a_statewise_threshold_at_d_needs_a_statewise_dual_and_d():
+def test_a_statewise_threshold_at_the_cost_limit_needs_a_statewise_dual_and_the_cost_limit():
     with pytest.raises(ValueError, match="statewise_threshold='cost_limit' is the threshold of a state-wise"):
         make_loss("gmm_ssac", statewise_threshold="cost_limit")
     with pytest.raises(ValueError, match="statewise_threshold='cost_limit' holds every state's risk"):

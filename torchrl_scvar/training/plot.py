@@ -314,7 +314,7 @@ def plot_cost_distributions(run_dir, out: Path, pairs: int = 4) -> Path | None:
             axis.plot([mu], [0], marker="^", markersize=8, color=colour, clip_on=False)
         axis.plot(grid, total, color="black", linewidth=1.5, label="mixture")
         axis.axvline(float(risk[index]), color="red", linewidth=2, label=f"the risk = {float(risk[index]):.3g}")
-        axis.axvline(constraint.threshold, color="gray", linestyle="--", label=f"d = {constraint.threshold:.3g}")
+        axis.axvline(constraint.threshold, color="gray", linestyle="--", label=f"threshold {constraint.threshold:.3g}")
         axis.set(title=f"pair {index + 1} along the episode", xlabel="discounted cost return", ylabel="density")
         axis.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.15), frameon=False)
     figure.suptitle(
