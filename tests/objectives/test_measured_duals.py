@@ -63,13 +63,21 @@ def test_no_finished_episode_and_the_warmup_leave_lambda_unchanged():
     assert warming().item() != pytest.approx(0.3)
 
 
-def test_the_pid_multiplier_follows_stooke_et_al_in_omnisafes_form():
+@pytest.mark.parametrize(
+    "signal, risk_level, window_measure",
+    [("pid", None, lambda window: sum(window) / len(window)), ("pid_risk", 1 / 3, max)],  # CVaR_1/3 of 3: the max
+)
+def test_the_pid_multiplier_follows_stooke_et_al_in_omnisafes_form(signal, risk_level, window_measure):
     k_p, k_i, k_d, ema, delay = 0.1, 0.01, 0.05, 0.9, 2
-    multiplier = MeasuredMultiplier("pid", 25.0, window=1, pid_gains=(k_p, k_i, k_d), ema=ema, d_delay=delay)
+    multiplier = MeasuredMultiplier(
+        signal, 25.0, window=3, risk_level=risk_level, pid_gains=(k_p, k_i, k_d), ema=ema, d_delay=delay
+    )
     integral = proportional = cost_ema = 0.0
-    history = []
-    for cost in (45.0, 65.0, 30.0, 10.0, 80.0):
-        multiplier.record(torch.tensor([cost]), frames=1000)
+    history, window = [], []
+    for episode_cost in (45.0, 65.0, 30.0, 10.0, 80.0, 0.0):
+        multiplier.record(torch.tensor([episode_cost]), frames=1000)
+        window = [*window, episode_cost][-3:]
+        cost = window_measure(window)
         delta = cost - 25.0
         integral = max(0.0, integral + k_i * delta)
         proportional = ema * proportional + (1 - ema) * delta
@@ -87,6 +95,9 @@ def test_the_pid_multiplier_follows_stooke_et_al_in_omnisafes_form():
         ({"signal": "episode_costs"}, "dual_signal"),
         ({"window": 0}, "dual_window must be an integer >= 1"),
         ({"warmup_frames": -1}, "dual_warmup_frames must be an integer >= 0"),
+        ({"signal": "pid_risk"}, "risk_level is given exactly for the signals"),
+        ({"risk_level": 0.5}, "risk_level is given exactly for the signals"),
+        ({"signal": "episode_risk", "risk_level": 1.5}, r"risk_level must lie in \(0, 1\]"),
     ],
 )
 def test_bad_settings_are_refused(kwargs, message):
@@ -94,9 +105,10 @@ def test_bad_settings_are_refused(kwargs, message):
         MeasuredMultiplier(**{"signal": "episode_cost", "cost_limit": 25.0, **kwargs})
 
 
-def test_episode_risk_needs_a_preset_with_a_risk_level_and_a_measured_signal_needs_d():
-    with pytest.raises(ValueError, match="episode_risk' reads the preset's risk level on the episode costs; 'sac_lag'"):
-        make_loss("sac_lag", dual_signal="episode_risk", cost_limit=25.0)
+@pytest.mark.parametrize("signal", ["episode_risk", "pid_risk"])
+def test_a_risk_signal_needs_a_preset_with_a_risk_level_and_a_measured_signal_needs_d(signal):
+    with pytest.raises(ValueError, match=f"{signal}' reads the preset's risk level on the episode costs; 'sac_lag'"):
+        make_loss("sac_lag", dual_signal=signal, cost_limit=25.0)
     with pytest.raises(ValueError, match="needs cost_limit, the episodic limit D"):
         make_loss("sac_lag", dual_signal="episode_cost", cost_limit=None)
 
@@ -126,11 +138,17 @@ def test_in_the_loss_lambda_is_the_actors_coefficient_and_divides_its_loss():
     assert logged["lambda"].item() == 3.0 and "risk" in logged.keys()  # both views, side by side
 
 
-def test_with_a_statewise_dual_the_coefficient_is_lambda_plus_kappa_s():
-    loss = make_loss("gmm_ssac_measured", cost_limit=1.0, dual_warmup=0)
-    batch = make_batch()
+def set_lambda(measured, value):
     with torch.no_grad():
-        loss.constraint.measured.raw.fill_(2.0)
+        (measured.value if measured.signal in ("pid", "pid_risk") else measured.raw).fill_(value)
+
+
+@pytest.mark.parametrize("signal", ["episode_risk", "pid_risk"])
+def test_with_a_statewise_dual_the_coefficient_is_lambda_plus_kappa_s(signal):
+    loss = make_loss("gmm_ssac_measured", cost_limit=1.0, dual_warmup=0, dual_signal=signal)
+    batch = make_batch()
+    set_lambda(loss.constraint.measured, 2.0)
+    with torch.no_grad():
         loss.constraint.lagrange.network[-1].weight.normal_()  # kappa(s) different per state
     observation = batch.get("observation")
     kappa = loss.constraint.kappa(observation)
@@ -138,7 +156,8 @@ def test_with_a_statewise_dual_the_coefficient_is_lambda_plus_kappa_s():
     torch.testing.assert_close(coefficient, 2.0 + kappa)
     assert kappa.std() > 0  # the critic's multiplier still differs from state to state
     parameters = set(loss.constraint.dual_parameters())
-    assert loss.constraint.measured.raw in parameters and len(parameters) > 1  # kappa(s) still learns
+    assert parameters >= set(loss.constraint.lagrange.parameters())  # kappa(s) still learns
+    assert parameters - set(loss.constraint.lagrange.parameters()) == set(loss.constraint.measured.parameters())
 
 
 def test_lambdas_share_follows_the_expected_cost_where_the_bound_at_d_is_flat():
@@ -147,8 +166,7 @@ def test_lambdas_share_follows_the_expected_cost_where_the_bound_at_d_is_flat():
     loss = make_loss("gmm_ssac_measured", cost_limit=1.0, dual_warmup=0)
     constraint = loss.constraint
     assert type(constraint.measured_risk).__name__ == "Expectation"
-    with torch.no_grad():
-        constraint.measured.raw.fill_(2.0)
+    set_lambda(constraint.measured, 2.0)
     observation = make_batch().get("observation")[:4]
     action = torch.linspace(-0.5, 0.5, 4, dtype=torch.float64, requires_grad=True)
     d = constraint.threshold

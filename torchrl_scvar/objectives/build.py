@@ -21,6 +21,7 @@ from torchrl_scvar.objectives.cost_critics import (
 from torchrl_scvar.objectives.cppo import CPPOLoss
 from torchrl_scvar.objectives.cvar_cpo import CVaRCPOLoss
 from torchrl_scvar.objectives.lagrange import (
+    RISK_SIGNALS,
     LagrangeMultiplier,
     MeasuredMultiplier,
     StatewiseLagrange,
@@ -226,17 +227,18 @@ def _make_measured(algorithm: str, spec: Algorithm, options: ConstraintOptions, 
             f"dual_signal={options.dual_signal!r} needs cost_limit, the episodic limit D its measured episode costs "
             "are held to (task_constraint(env, gamma).cost_limit for a known env)."
         )
-    if options.dual_signal == "episode_risk" and spec.risk not in TAIL_RISKS:
+    reads_risk = options.dual_signal in RISK_SIGNALS
+    if reads_risk and spec.risk not in TAIL_RISKS:
         raise ValueError(
-            f"dual_signal='episode_risk' reads the preset's risk level on the episode costs; {algorithm!r}'s risk "
-            f"({spec.risk}) has none: use 'episode_cost'."
+            f"dual_signal={options.dual_signal!r} reads the preset's risk level on the episode costs; "
+            f"{algorithm!r}'s risk ({spec.risk}) has none: use 'episode_cost' or 'pid'."
         )
     return MeasuredMultiplier(
         options.dual_signal,
         check_nonnegative_number(cost_limit, "cost_limit"),
         window=options.dual_window,
         warmup_frames=options.dual_warmup_frames,
-        risk_level=alpha if options.dual_signal == "episode_risk" else None,
+        risk_level=alpha if reads_risk else None,
     )
 
 

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 
 from torchrl_scvar._validation import check_choice, check_nonnegative_number, check_positive_int
 
-__all__ = ["MEASURED_SIGNALS", "LagrangeMultiplier", "MeasuredMultiplier", "StatewiseLagrange"]
+__all__ = ["MEASURED_SIGNALS", "RISK_SIGNALS", "LagrangeMultiplier", "MeasuredMultiplier", "StatewiseLagrange"]
 
 PARAMETERIZATIONS = ("softplus", "exp")
 
@@ -137,9 +137,14 @@ class StatewiseLagrange(nn.Module):
         return f"cap={self.cap}, floor={self.floor}, warmup={self.warmup}"
 
 
-MEASURED_SIGNALS = ("episode_cost", "pid", "episode_risk")
+MEASURED_SIGNALS = ("episode_cost", "pid", "episode_risk", "pid_risk")
 """The measured signals of :class:`MeasuredMultiplier` (a SAC-family preset's ``dual_signal`` besides
 ``"critic"``, its cost critic on replay pairs: the paper's Eq. 22)."""
+
+RISK_SIGNALS = ("episode_risk", "pid_risk")
+"""The measured signals that read the preset's risk level on the window of episode costs."""
+
+_PID_SIGNALS = ("pid", "pid_risk")
 
 
 class MeasuredMultiplier(nn.Module):
@@ -158,17 +163,23 @@ class MeasuredMultiplier(nn.Module):
     - ``"pid"`` (Stooke, Achiam and Abbeel 2020, in OmniSafe's form): at each record with finished episodes,
       ``delta = J_C - D``, ``I <- max(0, I + k_i delta)``, ``P <- EMA(delta)``, ``D_term <- max(0, EMA(J_C) -
       EMA(J_C) d_delay records ago)``, ``lambda = max(0, k_p P + I + k_d D_term)``; :meth:`loss` is zero.
+    - ``"pid_risk"`` (ours): the ``"pid"`` step on ``risk(window)`` in place of J_C. On long episodes the window
+      turns over slowly (10 episodes of 1000 steps: 10k frames), and ``"episode_risk"``'s Adam step, about its
+      learning rate per update whatever the error, keeps integrating a stale excess for all of that time; the
+      PID step moves once per record, in proportion to the error, and its P and D terms answer before the
+      integral winds up.
 
     lambda does not move before ``warmup_frames`` frames or while the window is empty (the diagnostics say how many
     episodes it holds).
 
     Args:
-        signal: ``"episode_cost"``, ``"episode_risk"`` or ``"pid"``.
+        signal: ``"episode_cost"``, ``"episode_risk"``, ``"pid"`` or ``"pid_risk"``.
         cost_limit: D, the episodic cost limit, >= 0.
         window: N, the episodes the signal is read over (OmniSafe: 10), >= 1.
         warmup_frames: frames before lambda moves (OmniSafe's is ~200k), >= 0.
         initial_value: lambda at the start, >= 0 (OmniSafe: 0.001).
-        risk_level: alpha of ``"episode_risk"``'s empirical CVaR; None: the window's mean (an expectation preset).
+        risk_level: alpha in (0, 1] of the empirical CVaR of ``"episode_risk"`` and ``"pid_risk"`` (required by
+            them, refused by the others).
         pid_gains: ``(k_p, k_i, k_d)``; ema: the EMAs' weight of the past; d_delay: records between the D term's
             two EMAs.
     """
@@ -192,13 +203,18 @@ class MeasuredMultiplier(nn.Module):
         check_positive_int(warmup_frames, "dual_warmup_frames", minimum=0)
         cost_limit = check_nonnegative_number(cost_limit, "cost_limit")
         initial_value = check_nonnegative_number(initial_value, "initial_value")
+        if (risk_level is None) == (signal in RISK_SIGNALS):
+            raise ValueError(
+                f"risk_level is given exactly for the signals {list(RISK_SIGNALS)}; got risk_level={risk_level} "
+                f"with signal={signal!r}."
+            )
         if risk_level is not None and not 0 < risk_level <= 1:
             raise ValueError(f"risk_level must lie in (0, 1]; got {risk_level}.")
         self.signal, self.cost_limit, self.warmup_frames = signal, cost_limit, warmup_frames
         self.risk_level, self.pid_gains, self.ema, self.d_delay = risk_level, tuple(pid_gains), ema, d_delay
         self.register_buffer("costs", torch.full((window,), math.nan))
         self.register_buffer("frames", torch.zeros((), dtype=torch.long))
-        if signal == "pid":
+        if signal in _PID_SIGNALS:
             self.register_buffer("value", torch.tensor(float(initial_value)))
             self.register_buffer("integral", torch.zeros(()))
             self.register_buffer("proportional", torch.zeros(()))
@@ -222,7 +238,8 @@ class MeasuredMultiplier(nn.Module):
         return seen.mean() if seen.numel() else torch.tensor(math.nan)
 
     def measured_risk(self) -> Tensor:
-        """The window's risk: its empirical CVaR at ``risk_level`` (its mean without one; NaN while empty)."""
+        """The window's risk, what lambda holds to D: its empirical CVaR at ``risk_level`` (its mean without one;
+        NaN while empty)."""
         seen = self.costs[self.costs.isfinite()]
         if not seen.numel() or self.risk_level is None:
             return self.measured_cost()
@@ -238,8 +255,8 @@ class MeasuredMultiplier(nn.Module):
         if not episode_costs.numel():
             return
         self.costs.copy_(torch.cat([self.costs, episode_costs])[-self.costs.numel() :])
-        if self.signal == "pid" and self.active:
-            self._pid_step(self.measured_cost())
+        if self.signal in _PID_SIGNALS and self.active:
+            self._pid_step(self.measured_risk())
 
     def _pid_step(self, cost: Tensor) -> None:
         k_p, k_i, k_d = self.pid_gains
@@ -254,18 +271,18 @@ class MeasuredMultiplier(nn.Module):
 
     def forward(self) -> Tensor:
         """lambda, a scalar tensor."""
-        if self.signal == "pid":
+        if self.signal in _PID_SIGNALS:
             return self.value
         with torch.no_grad():
             self.raw.clamp_(min=0)  # OmniSafe clamps after each step; here before the next use
         return self.raw
 
     def loss(self) -> Tensor:
-        """``-lambda (signal - D)``, the measured signal detached; zero (no step) while inactive, and for PID."""
-        if self.signal == "pid" or not self.active:
+        """``-lambda (risk(window) - D)``, the measured signal detached; zero (no step) while inactive, and for
+        the PID signals."""
+        if self.signal in _PID_SIGNALS or not self.active:
             return self() * 0.0
-        signal = self.measured_risk() if self.signal == "episode_risk" else self.measured_cost()
-        return -self() * (signal - self.cost_limit)
+        return -self() * (self.measured_risk() - self.cost_limit)
 
     def extra_repr(self) -> str:
         return f"signal={self.signal!r}, cost_limit={self.cost_limit:g}, window={self.costs.numel()}"

@@ -146,7 +146,7 @@ class ConstraintOptions:
         dual_cap, dual_warmup, dual_hidden: the state-wise multiplier's cap, warm-up (updates without a dual
             step) and network (:class:`~torchrl_scvar.objectives.lagrange.StatewiseLagrange`).
         dual_signal: what drives the multiplier: ``"critic"`` (Eq. 22, the paper) or a measured signal,
-            ``"episode_cost"``, ``"pid"`` or ``"episode_risk"``
+            ``"episode_cost"``, ``"pid"``, ``"episode_risk"`` or ``"pid_risk"``
             (:class:`~torchrl_scvar.objectives.lagrange.MeasuredMultiplier`, which needs the episodic cost limit D);
             None: the preset's.
         dual_window, dual_warmup_frames: the measured signal's N episodes and the frames before lambda moves.

@@ -17,7 +17,7 @@ gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
 gmm_ssac_plus      GMM          SCVaR + its excess over d        kappa(s), state-wise (ours; see below)
-gmm_ssac_measured  GMM          SCVaR + its excess over D        lambda (measured CVaR of episode costs) + kappa(s)
+gmm_ssac_measured  GMM          SCVaR + its excess over D        PID lambda (measured CVaR of episode costs) + kappa(s)
                                 (actor: lambda x the mean,       on Risk(s, a) <= D
                                 kappa(s) x the CVaR bound at D)
 ================== ============ ================================ ==================================================
@@ -25,21 +25,23 @@ gmm_ssac_measured  GMM          SCVaR + its excess over D        lambda (measure
 Every constrained preset takes ``dual_signal`` (:class:`ConstraintOptions`): ``"critic"`` (the multiplier learns
 from the cost critic on replay pairs, Eq. 22: the paper's presets' default) or a measured signal, the undiscounted
 cost of the last N finished training episodes (:class:`~torchrl_scvar.objectives.lagrange.MeasuredMultiplier`):
-``"episode_cost"`` (OmniSafe's SAC-Lag), ``"pid"`` (the PID Lagrangian) or ``"episode_risk"`` (ours: the preset's
-risk measure read on the measured costs).
+``"episode_cost"`` (OmniSafe's SAC-Lag), ``"pid"`` (the PID Lagrangian), and ours, ``"episode_risk"`` and
+``"pid_risk"`` (the same two steps on the preset's risk measure read on the measured costs).
 
-``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with a measured multiplier lambda on
-the empirical CVaR_alpha of the last 10 training episodes' costs against D (``dual_signal="episode_risk"``) beside the
-critic's kappa(s) (the actor's coefficient is ``lambda + kappa(s)``). kappa(s) holds each state's risk to the episodic
-limit D, not to the per-step d (``statewise_threshold="cost_limit"``: no state's tail cost-to-go may exceed the whole
-episode's limit; d would forbid every burst of cost that D allows). kappa(s)'s share of the actor's penalty follows the
-gradient of the mixture's CVaR bound at that threshold t (``actor_risk="cvar_bound"``, ``t + E[(G - t)_+] / alpha``: it
-sees the weight above t, which SCVaR ignores, and has no tail point that jumps, as the exact mixture CVaR's does where a
-mode's weight is near alpha; :class:`~torchrl_scvar.risk.SteeredRisk`), lambda's share the gradient of the mixture's
-mean (``measured_actor_risk="expectation"``: the bound has no slope where the critic reads below its threshold, as an
-under-reading critic does where the episodes exceed D), the actor's loss divided by 1 + coefficient, and SAC's
-entropy target at -2 per action dimension (TorchRL's -1 keeps the least risky policy a measurable distance inside the
-action bounds: docs/losses.md, "Why the actor ignored a capped multiplier").
+``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with a measured multiplier lambda, a
+PID Lagrangian on the empirical CVaR_alpha of the last 10 training episodes' costs against D
+(``dual_signal="pid_risk"``: on long episodes the window turns over slowly, and the Adam step of ``"episode_risk"``
+integrates the stale excess into swings of lambda that empty the budget) beside the critic's kappa(s) (the actor's
+coefficient is ``lambda + kappa(s)``). kappa(s) holds each state's risk to the episodic limit D, not to the per-step d
+(``statewise_threshold="cost_limit"``: no state's tail cost-to-go may exceed the whole episode's limit; d would forbid
+every burst of cost that D allows). kappa(s)'s share of the actor's penalty follows the gradient of the mixture's CVaR
+bound at that threshold t (``actor_risk="cvar_bound"``, ``t + E[(G - t)_+] / alpha``: it sees the weight above t, which
+SCVaR ignores, and has no tail point that jumps, as the exact mixture CVaR's does where a mode's weight is near alpha;
+:class:`~torchrl_scvar.risk.SteeredRisk`), lambda's share the gradient of the mixture's mean
+(``measured_actor_risk="expectation"``: the bound has no slope where the critic reads below its threshold, as an
+under-reading critic does where the episodes exceed D), the actor's loss divided by 1 + coefficient, and SAC's entropy
+target at -2 per action dimension (TorchRL's -1 keeps the least risky policy a measurable distance inside the action
+bounds: docs/losses.md, "Why the actor ignored a capped multiplier").
 
 ``gmm_ssac_plus`` is ours, not the paper's: GMM-SSAC with the fixes of the toy study (a state-wise dual on the
 policy's actions, a weight floor of 0.02, dead components reseeded, the moments regression, non-negative
@@ -205,8 +207,9 @@ ALGORITHMS: dict[str, Algorithm] = {
         options=_PLUS_OPTIONS,
     ),
     "gmm_ssac_measured": Algorithm(
-        "ours, not the paper's: gmm_ssac_plus with a measured multiplier beside kappa(s) (lambda on the empirical "
-        "CVaR_alpha of the last 10 training episodes' costs against D; coefficient lambda + kappa(s)), kappa(s) on "
+        "ours, not the paper's: gmm_ssac_plus with a measured multiplier beside kappa(s) (lambda, a PID Lagrangian on "
+        "the empirical CVaR_alpha of the last 10 training episodes' costs against D; coefficient lambda + kappa(s)), "
+        "kappa(s) on "
         "each state's risk against D, lambda's share of the actor's penalty along the gradient of the mixture's mean, "
         "kappa(s)'s along the mixture's CVaR bound at D, the actor's loss divided by 1 + its coefficient, "
         "SAC's entropy target -2 per action dimension",
@@ -215,7 +218,7 @@ ALGORITHMS: dict[str, Algorithm] = {
         alpha=0.5,
         options=(
             *_PLUS_OPTIONS,
-            ("dual_signal", "episode_risk"),
+            ("dual_signal", "pid_risk"),
             ("normalize_actor", True),
             ("actor_risk", "cvar_bound"),
             ("measured_actor_risk", "expectation"),
