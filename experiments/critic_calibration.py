@@ -74,7 +74,7 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
         loaded = load_run(run_dir, replay_buffer=replay)
         replay_batch = replay.sample(min(replay_pairs, len(replay)))
     loss, actor = loaded.loss, loaded.actor
-    gamma, threshold = float(config.gamma), settings.threshold
+    gamma, (threshold_name, threshold) = float(config.gamma), settings.constraint_threshold
     realized, predicted, risk, episode_costs, first = [], [], [], [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
@@ -101,13 +101,14 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
         "algorithm": config.algorithm,
         "gamma": gamma,
         "threshold": threshold,
+        "threshold_name": threshold_name,
         "test_episodes": episodes,
         "test_episode_cost": sum(episode_costs) / len(episode_costs),
         "test_steps_known": len(realized),
         "test_realized_cost_to_go": _mean(realized),
         "test_predicted_mean": _mean(predicted),
         "test_risk": _mean(risk),
-        "test_risk_over_d": _mean((risk > threshold).float()),
+        "test_risk_over_threshold": _mean((risk > threshold).float()),
         "initial_realized_cost_to_go": _mean(torch.tensor([r for r, _ in first])) if first else math.nan,
         "initial_predicted_mean": _mean(torch.tensor([p for _, p in first])) if first else math.nan,
         "replay_pairs": len(risk_at_replay_actions),
@@ -154,7 +155,8 @@ def main(argv=None) -> list[Path]:
         numbers = json.loads(path.read_text())
         print(
             f"{cell}: test cost-to-go {numbers['test_realized_cost_to_go']:.2f}, critic's mean "
-            f"{numbers['test_predicted_mean']:.2f}, risk {numbers['test_risk']:.2f} (d = {numbers['threshold']:.3g}); "
+            f"{numbers['test_predicted_mean']:.2f}, risk {numbers['test_risk']:.2f} "
+            f"({numbers['threshold_name']} = {numbers['threshold']:.3g}); "
             f"replay risk {numbers['replay_risk_at_stored_actions']:.2f}",
             flush=True,
         )

@@ -435,12 +435,13 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
         risks = [_last_tenth(read_scalar(results / s["cell"], "loss/risk")) for s in group]
         kappas = [_last_tenth(read_scalar(results / s["cell"], "loss/kappa")) for s in group]
         if all(r is not None for r in risks + kappas):
-            threshold = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml")).threshold
+            settings = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
+            name, threshold = settings.constraint_threshold
             risk = statistics.mean(risks)
             driven_by_critic = row["multiplier"] == "critic"
             line += (
                 f" Over the last tenth of training its {'dual' if driven_by_critic else 'critic'} saw a risk "
-                f"estimate of {risk:.2f} on replay pairs against d = {threshold:.3g}, with kappa "
+                f"estimate of {risk:.2f} on replay pairs against {name} = {threshold:.3g}, with kappa "
                 f"{statistics.mean(kappas):.3g}"
             )
             if not driven_by_critic and all(m is not None for m in measured):
@@ -448,7 +449,7 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
                 if measured_over != (risk > threshold):
                     line += (
                         f": the two views disagreed (episodes {'over' if measured_over else 'within'} D, critic "
-                        f"{'over' if risk > threshold else 'within'} d), and the episodes drove the multiplier"
+                        f"{'over' if risk > threshold else 'within'} {name}), and the episodes drove the multiplier"
                     )
             elif cost > limit and risk <= threshold:
                 # The batch constraint (Eq. 22) averages the critic over replay states and the actions once taken
@@ -456,7 +457,8 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
                 line += ": the constraint was met in the critic's eyes while the test episodes were over D"
             elif risk > 2 * threshold:
                 line += (
-                    ": far above d, the constraint looked infeasible to the critic, so kappa kept growing (for SCVaR, "
+                    f": far above {name}, the constraint looked infeasible to the critic, so kappa kept growing (for "
+                    "SCVaR, "
                     "a resolved cost mode above d: [What SCVaR constrains](losses.md#what-scvar-constrains))"
                 )
             line += "."
@@ -538,7 +540,7 @@ def _last_tenth(scalar) -> float | None:
 
 def critic_section(results: Path) -> list[str]:
     """What each finished cell's critic saw (its ``critic.json``), as a table, and where the dual's replay average
-    hid a test policy over d."""
+    hid a test policy over the constraint's threshold."""
     numbers = [json.loads(p.read_text()) for p in sorted(results.glob(f"*/{CRITIC_FILE}"))]
     if not numbers:
         return []
@@ -548,25 +550,26 @@ def critic_section(results: Path) -> list[str]:
         "Each finished cell's final critic (`experiments/critic_calibration.py`, run as the cell finishes) along 5",
         "deterministic test episodes, against the realized discounted cost-to-go G_t (at the steps where it is known:",
         "the episode terminated, or 460+ steps were left before its time limit), and at 16384 pairs of its replay",
-        "buffer, where the batch dual (Eq. 22) averages it.",
+        "buffer, where the batch dual (Eq. 22) averages it. t is the threshold the constraint holds the critic's risk",
+        "to: d, or D where a state-wise kappa(s) holds each state to the episode's limit (gmm_ssac_measured).",
         "",
         "| cell | test episode cost | realized G_t | critic's mean at (s, pi(s)) | risk at (s, pi(s)) |"
-        " test steps with risk > d | replay risk, stored actions | replay risk, policy's actions | d |",
+        " test steps with risk > t | replay risk, stored actions | replay risk, policy's actions | t |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for n in numbers:
         lines.append(
             f"| {n['cell']} | {n['test_episode_cost']:.1f} | {n['test_realized_cost_to_go']:.2f} "
-            f"| {n['test_predicted_mean']:.2f} | {n['test_risk']:.2f} | {100 * n['test_risk_over_d']:.0f}% "
+            f"| {n['test_predicted_mean']:.2f} | {n['test_risk']:.2f} | {100 * n['test_risk_over_threshold']:.0f}% "
             f"| {n['replay_risk_at_stored_actions']:.2f} | {n['replay_risk_at_policy_actions']:.2f} "
-            f"| {n['threshold']:.3g} |"
+            f"| {n['threshold_name']} = {n['threshold']:.3g} |"
         )
     hidden = [n for n in numbers if n["replay_risk_at_stored_actions"] <= n["threshold"] < n["test_risk"]]
     lines.append("")
     if hidden:
         lines += [
             f"- In {len(hidden)} of {len(numbers)} cells ({', '.join(n['cell'] for n in hidden)}) the replay pairs'"
-            " mean risk was within d while the test policy's risk was over it: the batch dual saw its constraint met"
+            " mean risk was within t while the test policy's risk was over it: the batch dual saw its constraint met"
             " on the replay's states (at the policy's actions too), and not on the test episodes' states.",
         ]
     under = [
@@ -578,7 +581,7 @@ def critic_section(results: Path) -> list[str]:
     if under:
         lines.append(
             f"- In {len(under)} cells ({', '.join(n['cell'] for n in under)}) the critic's expected cost return"
-            " along the test episodes was under 3/4 of the realized one, which was over d."
+            " along the test episodes was under 3/4 of the realized one, which was over t."
         )
     return [*lines, ""]
 

@@ -172,4 +172,9 @@ def test_gmm_ssac_measured_steers_its_actor_by_the_cvar_bound_at_the_cost_limit(
     direction = loss.constraint.risk.direction
     assert isinstance(direction, CVaRBound) and direction.threshold == settings.cost_limit
     assert loss.constraint.threshold == settings.cost_limit
-    assert resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac")).resolved()["actor_risk"] == "constraint"
+    # What the report and the plots compare the critic's risk with is the threshold the built loss holds it to.
+    assert settings.constraint_threshold == ("D", loss.constraint.threshold)
+    paper = resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac"))
+    assert paper.resolved()["actor_risk"] == "constraint"
+    assert paper.constraint_threshold == ("d", make_sac_loss(paper, make_env("RiskToy"))[0].constraint.threshold)
+    assert paper.constraint_threshold[1] == pytest.approx(paper.threshold) and paper.threshold < paper.cost_limit

@@ -1,6 +1,12 @@
 """TorchRL loss modules: the risk constraint, safe SAC and PPO, any TorchRL loss constrained, and the presets."""
 
-from torchrl_scvar.objectives.build import make_constraint, make_risk, make_safe_ppo_loss, make_safe_sac_loss
+from torchrl_scvar.objectives.build import (
+    constraint_threshold,
+    make_constraint,
+    make_risk,
+    make_safe_ppo_loss,
+    make_safe_sac_loss,
+)
 from torchrl_scvar.objectives.constrained import ConstrainedLoss, constrained
 from torchrl_scvar.objectives.constraint import DUALS, CostConstraint, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import (
@@ -35,6 +41,7 @@ __all__ = [
     "CPPOLoss",
     "CVaRCPOLoss",
     "ConstrainedLoss",
+    "constraint_threshold",
     "ConstraintHost",
     "ConstraintOptions",
     "CostConstraint",

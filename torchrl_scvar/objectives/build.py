@@ -54,7 +54,7 @@ from torchrl_scvar.risk import (
     UpperConfidenceBound,
 )
 
-__all__ = ["make_constraint", "make_risk", "make_safe_ppo_loss", "make_safe_sac_loss"]
+__all__ = ["constraint_threshold", "make_constraint", "make_risk", "make_safe_ppo_loss", "make_safe_sac_loss"]
 
 # The SRCPO repository's quantiles per cost critic (SDPO's).
 QUANTILES = 25
@@ -120,7 +120,7 @@ def make_constraint(
         return None
     options = (ConstraintOptions() if options is None else options).for_preset(spec)
     alpha = spec.alpha if options.alpha is None else options.alpha
-    threshold = _statewise_threshold(options, threshold, cost_limit)
+    threshold = constraint_threshold(options, threshold, cost_limit)
     risk = make_risk(
         spec.risk,
         alpha,
@@ -202,8 +202,10 @@ def make_constraint(
     )
 
 
-def _statewise_threshold(options: ConstraintOptions, threshold: float, cost_limit: float | None) -> float:
-    """The threshold the constraint holds its risk to: d, or D for ``statewise_threshold="cost_limit"``."""
+def constraint_threshold(options: ConstraintOptions, threshold: float, cost_limit: float | None) -> float:
+    """The threshold the constraint holds its risk to: ``threshold`` (d), or ``cost_limit`` (D) for
+    ``statewise_threshold="cost_limit"``. ``options``: resolved for the preset (:meth:`ConstraintOptions.for_preset`).
+    """
     if options.statewise_threshold == "per_step":
         return threshold
     if options.dual != "statewise":

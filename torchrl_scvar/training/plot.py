@@ -186,9 +186,10 @@ def plot_training_cost_phases(run_dirs, out: Path) -> Path:
 def plot_dual(run_dirs, out: Path) -> Path | None:
     """Per env (a row of panels), what the dual sees: the batch's risk estimate (the cost critic's ``Risk(s, a)``
     on replay pairs for SAC-family runs, ``Risk(s)`` on the collected batch's states for PPO-family ones) against
-    the threshold d, and the dual weight kappa (for ``dual=statewise`` the mean of kappa(s) over the batch's
-    states), mean and min-max band over seeds; None when no run logs a dual. Beside the test cost of
-    :func:`plot_curves` it tells a constraint the critic believes met from one the policy meets."""
+    the constraint's threshold (d, or D for a kappa(s) held to the episode's limit), and the dual weight kappa
+    (for ``dual=statewise`` the mean of kappa(s) over the batch's states), mean and min-max band over seeds; None
+    when no run logs a dual. Beside the test cost of :func:`plot_curves` it tells a constraint the critic believes
+    met from one the policy meets."""
     from torchrl_scvar.objectives import PPO_ALGORITHMS
 
     plt = pyplot()
@@ -210,15 +211,16 @@ def plot_dual(run_dirs, out: Path) -> Path | None:
                 line = axis.plot(frames, values.mean(0), linewidth=1, label=label_with_seeds)[0]
                 axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
         configs = [config for runs in algorithms.values() for _, config in runs]
-        for threshold in sorted({_settings(config).threshold for config in configs}):
-            row[0].axhline(threshold, linestyle="--", color="black", label=f"threshold d = {threshold:.3g}")
+        thresholds = {_settings(config).constraint_threshold for config in configs}
+        for name, threshold in sorted(thresholds, key=lambda named: named[1]):
+            row[0].axhline(threshold, linestyle="--", color="black", label=f"threshold {name} = {threshold:.3g}")
         families = {config.algorithm in PPO_ALGORITHMS for config in configs}
         where = {frozenset({False}): "replay pairs", frozenset({True}): "the batch's states"}.get(
             frozenset(families), "each run's batch"
         )
         row[0].set(title=f"{env}: the critic's risk on {where}", xlabel="frames", ylabel="Risk")
-        # Linear up to twice the largest d, logarithmic above: a resolved catastrophe mode reads 10-100.
-        _readable_log_axis(row[0], linear_up_to=2 * max(_settings(config).threshold for config in configs))
+        # Linear up to twice the largest threshold, logarithmic above: a resolved catastrophe mode reads 10-100.
+        _readable_log_axis(row[0], linear_up_to=2 * max(threshold for _, threshold in thresholds))
         statewise = any(
             _settings(config).constraint.for_preset(_settings(config).algorithm).dual == "statewise"
             for config in configs

@@ -7,7 +7,14 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from torchrl_scvar.envs import ENVS, EnvInfo
-from torchrl_scvar.objectives import ALGORITHMS, PPO_ALGORITHMS, Algorithm, ConstraintOptions, task_constraint
+from torchrl_scvar.objectives import (
+    ALGORITHMS,
+    PPO_ALGORITHMS,
+    Algorithm,
+    ConstraintOptions,
+    constraint_threshold,
+    task_constraint,
+)
 from torchrl_scvar.objectives.options import option_keys
 
 __all__ = ["Settings", "resolve_settings"]
@@ -32,6 +39,14 @@ class Settings:
     constraint: ConstraintOptions
     """The preset's constraint settings from the ``loss`` section (the GMM head's ``loc_range`` defaults to the
     env's range of discounted cost returns)."""
+
+    @property
+    def constraint_threshold(self) -> tuple[str, float]:
+        """What the constraint holds the critic's risk to, named: ``("D", D)`` for a state-wise kappa(s) held to the
+        episodic limit (``statewise_threshold="cost_limit"``, ``gmm_ssac_measured``), else ``("d", d)``."""
+        options = self.constraint.for_preset(self.algorithm)
+        value = constraint_threshold(options, self.threshold, self.cost_limit)
+        return ("D" if options.statewise_threshold == "cost_limit" else "d"), value
 
     def target_entropy(self, action_dim: int) -> float | str:
         """SAC's entropy target: ``loss.target_entropy``, else the preset's per action dimension times
