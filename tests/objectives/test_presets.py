@@ -10,7 +10,7 @@ import pytest
 import torch
 
 import torchrl_scvar.bellman_em as bellman_em_module
-from tests.objectives.helpers import ACTION_DIM, OBSERVATION_DIM, make_batch, make_networks
+from tests.objectives.helpers import ACTION_DIM, OBSERVATION_DIM, make_batch, make_loss, make_networks
 from tests.training.helpers import toy_config
 from torchrl_scvar.envs import ENVS
 from torchrl_scvar.modules import make_value
@@ -154,10 +154,15 @@ def test_actor_risk_is_checked_where_it_enters():
     with pytest.raises(ValueError, match="actor_risk=.cvar. is not one of"):
         ConstraintOptions(actor_risk="cvar")
     actor, qvalue = make_networks()
-    with pytest.raises(ValueError, match="reads a distribution"):
+    with pytest.raises(ValueError, match="actor_risk='mixture_cvar' reads a distribution"):
         make_safe_sac_loss(
             "sac_lag", actor, qvalue, threshold=1.0, options=ConstraintOptions(actor_risk="mixture_cvar"), **SIZES
         )
+    measured = {"dual": "statewise", "dual_signal": "episode_cost", "alpha": 0.5}
+    for algorithm in ("sac_lag", "cal"):  # no distribution to read a tail from; their own risk and the mean are fine
+        with pytest.raises(ValueError, match="measured_actor_risk='cvar_bound' reads a distribution; .* use"):
+            make_loss(algorithm, **measured, measured_actor_risk="cvar_bound")
+        make_loss(algorithm, **measured, measured_actor_risk="expectation")
 
 
 def test_gmm_ssac_measured_steers_its_actor_by_the_cvar_bound_at_the_cost_limit(tmp_path):

@@ -132,11 +132,7 @@ def make_constraint(
         threshold=threshold,
     )
     if options.actor_risk != "constraint":
-        if spec.cost_critic not in ("gmm", "gaussian"):
-            raise ValueError(
-                f"actor_risk={options.actor_risk!r} reads a distribution; {algorithm!r}'s cost critic "
-                f"({spec.cost_critic}) gives none: use actor_risk='constraint'."
-            )
+        _check_reads_distribution("actor_risk", options.actor_risk, algorithm, spec, "'constraint'")
         direction = make_risk(
             options.actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples, threshold=threshold
         )
@@ -180,6 +176,9 @@ def make_constraint(
             reseed_dead=options.reseed_dead,
             compiled_em=options.compiled_em,
         )
+    measured_risk = options.measured_actor_risk
+    if measured_risk not in (None, "expectation", spec.risk):
+        _check_reads_distribution("measured_actor_risk", measured_risk, algorithm, spec, "'expectation'")
     return CostConstraint(
         critic,
         risk,
@@ -195,11 +194,17 @@ def make_constraint(
         measured=_make_measured(algorithm, spec, options, alpha, cost_limit),
         normalize_actor=options.normalize_actor,
         measured_risk=None
-        if options.measured_actor_risk is None
-        else make_risk(
-            options.measured_actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples, threshold=threshold
-        ),
+        if measured_risk is None
+        else make_risk(measured_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples, threshold=threshold),
     )
+
+
+def _check_reads_distribution(name: str, value: str, algorithm: str, spec: Algorithm, instead: str) -> None:
+    if spec.cost_critic not in ("gmm", "gaussian"):
+        raise ValueError(
+            f"{name}={value!r} reads a distribution; {algorithm!r}'s cost critic ({spec.cost_critic}) gives none: "
+            f"use {name}={instead}."
+        )
 
 
 def constraint_threshold(options: ConstraintOptions, threshold: float, cost_limit: float | None) -> float:
