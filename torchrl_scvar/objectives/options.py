@@ -159,10 +159,11 @@ class ConstraintOptions:
         actor_risk: the risk measure whose gradient the actor's step follows while the constraint and its dual read
             the preset's risk (:class:`~torchrl_scvar.risk.SteeredRisk`): ``"constraint"`` (the preset's own risk,
             the paper) or a name of :data:`RISKS`, for a distributional cost critic (GMM or Gaussian); None: the
-            preset's (``gmm_ssac_measured``: ``"cvar_bound"``, the CVaR bound at the threshold d).
+            preset's (``gmm_ssac_measured``: ``"cvar_bound"``, the CVaR bound at its threshold D).
         measured_actor_risk: where a measured lambda sits beside kappa(s) (a measured ``dual_signal`` with
             ``dual="statewise"``), the risk measure whose gradient lambda's share of the actor's penalty follows
-            (a name of :data:`RISKS`), kappa(s)'s share following ``actor_risk``; None: the preset's
+            (a name of :data:`RISKS`; on a critic without a distribution, scalar or ensemble, only
+            ``"expectation"`` or the preset's own risk), kappa(s)'s share following ``actor_risk``; None: the preset's
             (``gmm_ssac_measured``: ``"expectation"``), else ``actor_risk``'s (:class:`CostConstraint`).
         statewise_threshold: what kappa(s) holds the critic's Risk(s, a) to, state by state (``dual="statewise"``):
             ``"per_step"``, the per-step threshold d of Eq. 19 (the paper's d, every state's average share of D), or
