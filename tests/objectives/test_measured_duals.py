@@ -140,7 +140,7 @@ def test_in_the_loss_lambda_is_the_actors_coefficient_and_divides_its_loss():
 
 def set_lambda(measured, value):
     with torch.no_grad():
-        (measured.value if measured.signal in ("pid", "pid_risk") else measured.raw).fill_(value)
+        (measured.raw if "raw" in dict(measured.named_parameters()) else measured.value).fill_(value)  # Adam / PID
 
 
 @pytest.mark.parametrize("signal", ["episode_risk", "pid_risk"])

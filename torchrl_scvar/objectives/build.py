@@ -137,6 +137,9 @@ def make_constraint(
             options.actor_risk, alpha, ucb_k=options.ucb_k, mc_samples=options.mc_samples, threshold=threshold
         )
         risk = SteeredRisk(risk, direction)
+    measured_risk = options.measured_actor_risk
+    if measured_risk not in (None, "expectation", spec.risk):
+        _check_reads_distribution("measured_actor_risk", measured_risk, algorithm, spec, "'expectation'")
     if spec.cost_critic == "gmm" and cost_critic_network is None and options.loc_range is None:
         raise ValueError(
             f"{algorithm!r} needs options.loc_range, the range of the task's discounted cost returns that its GMM "
@@ -176,9 +179,6 @@ def make_constraint(
             reseed_dead=options.reseed_dead,
             compiled_em=options.compiled_em,
         )
-    measured_risk = options.measured_actor_risk
-    if measured_risk not in (None, "expectation", spec.risk):
-        _check_reads_distribution("measured_actor_risk", measured_risk, algorithm, spec, "'expectation'")
     return CostConstraint(
         critic,
         risk,
