@@ -14,7 +14,7 @@ loss:
   dual_cap: 100.0          # statewise: the largest kappa(s)
   dual_warmup: 128         # statewise: updates without a dual step
   dual_signal: null        # what drives the multiplier; null: the preset's (the paper's: critic, Eq. 22 on replay pairs); episode_cost (OmniSafe's SAC-Lag), pid (PID Lagrangian), episode_risk or pid_risk (ours: the two on the preset's risk) on the last dual_window training episodes' costs against D
-  dual_window: 10          # measured signals: N finished training episodes (OmniSafe: 10)
+  dual_window: null        # measured signals: N finished training episodes; null: the preset's (gmm_ssac_measured: 5), else 10 (OmniSafe)
   dual_warmup_frames: 0    # measured signals: frames before lambda moves (OmniSafe's ~200k is beyond a 100k budget)
   normalize_actor: null    # divide the actor's loss by 1 + its coefficient (OmniSafe, FSRL, SafePO); null: the preset's
   nonnegative_target: null # clamp a TD cost critic's bootstrapped cost-to-go at 0 (ours); null: the preset's, else on exactly with a measured dual_signal

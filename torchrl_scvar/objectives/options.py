@@ -149,7 +149,8 @@ class ConstraintOptions:
             ``"episode_cost"``, ``"pid"``, ``"episode_risk"`` or ``"pid_risk"``
             (:class:`~torchrl_scvar.objectives.lagrange.MeasuredMultiplier`, which needs the episodic cost limit D);
             None: the preset's.
-        dual_window, dual_warmup_frames: the measured signal's N episodes and the frames before lambda moves.
+        dual_window: the measured signal's N finished training episodes; None: the preset's, else 10 (OmniSafe).
+        dual_warmup_frames: the frames before a measured lambda moves.
         normalize_actor: divide the actor's loss by 1 + its coefficient; None: the preset's.
         nonnegative_target: clamp the bootstrapped cost-to-go at 0 in a TD cost critic's target (scalar, Gaussian
             mean, ensemble, quantile; :class:`~torchrl_scvar.objectives.CostCritic`); None: the preset's, else on
@@ -201,7 +202,7 @@ class ConstraintOptions:
     dual_warmup: int = _option(128, Number(0, integer=True), "statewise")
     dual_hidden: tuple[int, ...] = (64, 64)
     dual_signal: str | None = _option(None, Choice(("critic", *MEASURED_SIGNALS), allow_none=True))
-    dual_window: int = _option(10, Number(1, integer=True), "measured")
+    dual_window: int | None = _option(None, Number(1, integer=True, allow_none=True), "measured")
     dual_warmup_frames: int = _option(0, Number(0, integer=True), "measured")
     normalize_actor: bool | None = _option(None, Switch(allow_none=True))
     nonnegative_target: bool | None = _option(None, Switch(allow_none=True), "td_critic")

@@ -218,7 +218,8 @@ ALGORITHMS: dict[str, Algorithm] = {
         alpha=0.5,
         options=(
             *_PLUS_OPTIONS,
-            ("dual_signal", "pid_risk"),
+            ("dual_signal", "episode_risk"),
+            ("dual_window", 5),
             ("normalize_actor", True),
             ("actor_risk", "cvar_bound"),
             ("measured_actor_risk", "expectation"),
@@ -238,6 +239,7 @@ PRESET_OPTIONS = {
     "positive_map": "softplus",
     "scvar_excess": False,
     "dual_signal": "critic",
+    "dual_window": 10,
     "normalize_actor": False,
     "actor_risk": "constraint",
     "measured_actor_risk": None,
