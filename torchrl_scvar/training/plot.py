@@ -212,8 +212,10 @@ def plot_dual(run_dirs, out: Path) -> Path | None:
                 axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
         configs = [config for runs in algorithms.values() for _, config in runs]
         thresholds = {_settings(config).constraint_threshold for config in configs}
-        for name, threshold in sorted(thresholds, key=lambda named: named[1]):
-            row[0].axhline(threshold, linestyle="--", color="black", label=f"threshold {name} = {threshold:.3g}")
+        # d and D can share a panel (gmm_ssac_measured beside the paper's presets): one line style each.
+        for index, (name, threshold) in enumerate(sorted(thresholds, key=lambda named: named[1])):
+            style = ("--", ":")[index % 2]
+            row[0].axhline(threshold, linestyle=style, color="black", label=f"threshold {name} = {threshold:.3g}")
         families = {config.algorithm in PPO_ALGORITHMS for config in configs}
         where = {frozenset({False}): "replay pairs", frozenset({True}): "the batch's states"}.get(
             frozenset(families), "each run's batch"
