@@ -183,3 +183,17 @@ def test_gmm_ssac_measured_steers_its_actor_by_the_cvar_bound_at_the_cost_limit(
     assert paper.resolved()["actor_risk"] == "constraint"
     assert paper.constraint_threshold == ("d", make_sac_loss(paper, make_env("RiskToy"))[0].constraint.threshold)
     assert paper.constraint_threshold[1] == pytest.approx(paper.threshold) and paper.threshold < paper.cost_limit
+
+
+def test_gmm_ssac_measured_reads_a_window_of_5_episodes_and_a_users_window_wins(tmp_path):
+    from torchrl_scvar.envs import make_env
+    from torchrl_scvar.training.factories import make_sac_loss
+
+    def measured(*overrides):
+        settings = resolve_settings(toy_config(tmp_path, *overrides))
+        return make_sac_loss(settings, make_env("RiskToy"))[0].constraint.measured
+
+    preset = measured("algorithm=gmm_ssac_measured")
+    assert (preset.signal, preset.costs.numel()) == ("episode_risk", 5)
+    assert measured("algorithm=gmm_ssac_measured", "loss.dual_window=7").costs.numel() == 7
+    assert measured("algorithm=sac_pid").costs.numel() == 10  # OmniSafe's window
