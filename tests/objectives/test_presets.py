@@ -193,6 +193,7 @@ def test_gmm_ssac_measured_reads_a_window_of_5_episodes_and_a_users_window_wins(
         settings = resolve_settings(toy_config(tmp_path, *overrides))
         return make_sac_loss(settings, make_env("RiskToy"))[0].constraint.measured
 
+    assert resolve_settings(toy_config(tmp_path, "algorithm=gmm_ssac_measured")).resolved()["dual_window"] == 5
     preset = measured("algorithm=gmm_ssac_measured")
     assert (preset.signal, preset.costs.numel()) == ("episode_risk", 5)
     assert measured("algorithm=gmm_ssac_measured", "loss.dual_window=7").costs.numel() == 7

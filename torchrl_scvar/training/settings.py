@@ -86,6 +86,7 @@ class Settings:
             alpha=algorithm.alpha if options.alpha is None else options.alpha,
             dual=options.dual,
             dual_signal=options.dual_signal,
+            dual_window=options.dual_window if options.dual_signal != "critic" else None,
             normalize_actor=options.normalize_actor,
             actor_risk=options.actor_risk,
             measured_actor_risk=options.measured_actor_risk,
