@@ -618,16 +618,21 @@ def row_statistics(rows: list[dict], results: Path, limit: float) -> dict[str, d
 
 
 def multiplier_of(cell_dir: Path) -> str:
-    """What drove a cell's multiplier: ``critic`` (Eq. 22 on replay pairs), a measured signal, or ``-``."""
+    """What drove a cell's multiplier: ``critic`` (Eq. 22 on replay pairs), a measured signal with its window of
+    N episodes, the PPO recipe's ``loss.dual_signal``, or ``-``."""
     from omegaconf import OmegaConf
 
-    from torchrl_scvar.objectives import ALGORITHMS
+    from torchrl_scvar.objectives import ALGORITHMS, PPO_ALGORITHMS
+    from torchrl_scvar.training.settings import resolve_settings
 
     config = OmegaConf.load(cell_dir / "config.yaml")
-    preset = ALGORITHMS[config.algorithm]
-    if not preset.constrained:
+    if not {**ALGORITHMS, **PPO_ALGORITHMS}[config.algorithm].constrained:
         return "-"
-    return OmegaConf.select(config, "loss.dual_signal") or dict(preset.options).get("dual_signal", "critic")
+    if config.algorithm in PPO_ALGORITHMS:  # SafePPOLoss's own signal
+        return config.loss.dual_signal
+    resolved = resolve_settings(config).resolved()
+    signal = resolved["dual_signal"]
+    return signal if signal == "critic" else f"{signal}, N = {resolved['dual_window']}"
 
 
 def _commits(group: list[dict]) -> str:

@@ -9,7 +9,7 @@ import pytest
 
 import experiments.paper_runs as paper_runs
 from experiments import readme
-from tests.training.helpers import toy_command_line
+from tests.training.helpers import toy_command_line, toy_config
 
 
 def toy_options(algorithm):
@@ -44,6 +44,28 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
         alpha = next((float(o.split("=")[1]) for o in cell.options if o.startswith("loss.alpha=")), None)
         signal = next((o.split("=")[1] for o in cell.options if o.startswith("loss.dual_signal=")), None)
         assert cell.label == run_label(cell.algorithm, alpha, signal)
+
+
+@pytest.mark.parametrize(
+    "recipe, overrides, multiplier",
+    [
+        ("sac_scvar", ["algorithm=sac"], "-"),
+        ("sac_scvar", ["algorithm=gmm_ssac"], "critic"),
+        ("sac_scvar", ["algorithm=sac_pid"], "pid, N = 10"),
+        ("sac_scvar", ["algorithm=gmm_ssac_measured"], "episode_risk, N = 5"),
+        (
+            "sac_scvar",
+            ["algorithm=sac_lag", "loss.dual_signal=episode_cost", "loss.dual_window=3"],
+            "episode_cost, N = 3",
+        ),
+        ("ppo_scvar", ["algorithm=ppo_lag"], "states"),
+    ],
+)
+def test_the_report_names_what_drove_each_cells_multiplier(tmp_path, recipe, overrides, multiplier):
+    from omegaconf import OmegaConf
+
+    OmegaConf.save(toy_config(tmp_path, *overrides, recipe=recipe), tmp_path / "config.yaml")
+    assert paper_runs.multiplier_of(tmp_path) == multiplier
 
 
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):

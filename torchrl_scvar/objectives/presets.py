@@ -17,7 +17,7 @@ gmm_mixture_cvar   GMM          exact mixture CVaR               kappa
 gmm_max_cvar       GMM          max(SCVaR, mixture CVaR)         kappa
 gmm_adaptive_alpha GMM          SCVaR at alpha(s) from the actor kappa
 gmm_ssac_plus      GMM          SCVaR + its excess over d        kappa(s), state-wise (ours; see below)
-gmm_ssac_measured  GMM          SCVaR + its excess over D        PID lambda (measured CVaR of episode costs) + kappa(s)
+gmm_ssac_measured  GMM          SCVaR + its excess over D        lambda (measured CVaR of 5 episodes' costs) + kappa(s)
                                 (actor: lambda x the mean,       on Risk(s, a) <= D
                                 kappa(s) x the CVaR bound at D)
 ================== ============ ================================ ==================================================
@@ -29,10 +29,11 @@ cost of the last N finished training episodes (:class:`~torchrl_scvar.objectives
 ``"pid_risk"`` (the same two steps on the preset's risk measure read on the measured costs).
 
 ``gmm_ssac_measured`` is ours too, the successor of ``gmm_ssac_plus``: its options, with a measured multiplier lambda, a
-PID Lagrangian on the empirical CVaR_alpha of the last 10 training episodes' costs against D
-(``dual_signal="pid_risk"``: on long episodes the window turns over slowly, and the Adam step of ``"episode_risk"``
-integrates the stale excess into swings of lambda that empty the budget) beside the critic's kappa(s) (the actor's
-coefficient is ``lambda + kappa(s)``). kappa(s) holds each state's risk to the episodic limit D, not to the per-step d
+step of Adam on the empirical CVaR_alpha of the last 5 training episodes' costs against D
+(``dual_signal="episode_risk"``, ``dual_window=5``: on 1000-step episodes a window of 10 turns over in ~10k frames,
+and Adam, moving lambda by about its learning rate per update, integrates the stale excess into swings of lambda
+that empty the budget; a window of 5 halves that lag) beside the critic's kappa(s) (the actor's coefficient is
+``lambda + kappa(s)``). kappa(s) holds each state's risk to the episodic limit D, not to the per-step d
 (``statewise_threshold="cost_limit"``: no state's tail cost-to-go may exceed the whole episode's limit; d would forbid
 every burst of cost that D allows). kappa(s)'s share of the actor's penalty follows the gradient of the mixture's CVaR
 bound at that threshold t (``actor_risk="cvar_bound"``, ``t + E[(G - t)_+] / alpha``: it sees the weight above t, which
@@ -207,8 +208,8 @@ ALGORITHMS: dict[str, Algorithm] = {
         options=_PLUS_OPTIONS,
     ),
     "gmm_ssac_measured": Algorithm(
-        "ours, not the paper's: gmm_ssac_plus with a measured multiplier beside kappa(s) (lambda, a PID Lagrangian on "
-        "the empirical CVaR_alpha of the last 10 training episodes' costs against D; coefficient lambda + kappa(s)), "
+        "ours, not the paper's: gmm_ssac_plus with a measured multiplier beside kappa(s) (lambda, stepped by Adam on "
+        "the empirical CVaR_alpha of the last 5 training episodes' costs against D; coefficient lambda + kappa(s)), "
         "kappa(s) on "
         "each state's risk against D, lambda's share of the actor's penalty along the gradient of the mixture's mean, "
         "kappa(s)'s along the mixture's CVaR bound at D, the actor's loss divided by 1 + its coefficient, "
