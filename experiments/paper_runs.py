@@ -409,6 +409,7 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
     what the seeds do not allow yet."""
     from omegaconf import OmegaConf
 
+    from torchrl_scvar.objectives.lagrange import RISK_SIGNALS
     from torchrl_scvar.training.plot import read_scalar
     from torchrl_scvar.training.settings import resolve_settings
 
@@ -427,9 +428,16 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
         measured = [_last_tenth(read_scalar(results / s["cell"], "loss/measured_cost")) for s in group]
         if all(m is not None for m in measured):
             # Both views of one multiplier: what the episodes measured against D, what the critic read against d.
+            resolved = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml")).resolved()
             line += (
                 f" Its multiplier ({row['multiplier']}) read a measured training episode cost of "
-                f"{statistics.mean(measured):.1f} against D = {limit:g} over the last tenth of training, lambda "
+                f"{statistics.mean(measured):.1f}"
+            )
+            if resolved["dual_signal"] in RISK_SIGNALS:  # what it held to D: the window's CVaR, not its mean
+                window_risks = [_last_tenth(read_scalar(results / s["cell"], "loss/measured_risk")) for s in group]
+                line += f" (the window's CVaR_{resolved['alpha']:g}: {statistics.mean(window_risks):.1f})"
+            line += (
+                f" against D = {limit:g} over the last tenth of training, lambda "
                 f"{statistics.mean(_last_tenth(read_scalar(results / s['cell'], 'loss/lambda')) for s in group):.3g}."
             )
         risks = [_last_tenth(read_scalar(results / s["cell"], "loss/risk")) for s in group]
