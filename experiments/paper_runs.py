@@ -416,6 +416,7 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
     out = ["What these cells say:", ""]
     for label, row in by_row.items():
         group, estimates = row["group"], row["estimates"]
+        settings = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
         cost = estimates["test_cost"][0]
         side = "over" if cost > limit else "under"
         line = (
@@ -428,7 +429,7 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
         measured = [_last_tenth(read_scalar(results / s["cell"], "loss/measured_cost")) for s in group]
         if all(m is not None for m in measured):
             # Both views of one multiplier: what the episodes measured against D, what the critic read against d.
-            resolved = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml")).resolved()
+            resolved = settings.resolved()
             line += (
                 f" Its multiplier ({row['multiplier']}) read a measured training episode cost of "
                 f"{statistics.mean(measured):.1f}"
@@ -443,7 +444,6 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
         risks = [_last_tenth(read_scalar(results / s["cell"], "loss/risk")) for s in group]
         kappas = [_last_tenth(read_scalar(results / s["cell"], "loss/kappa")) for s in group]
         if all(r is not None for r in risks + kappas):
-            settings = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
             name, threshold = settings.constraint_threshold
             risk = statistics.mean(risks)
             driven_by_critic = row["multiplier"] == "critic"
