@@ -130,17 +130,15 @@ class Grid:
 
 def _task_cells(env: str, frames: int, seeds=(0, 1, 2)) -> list[Cell]:
     # Per-step settings of the paper's Table 1 (the recipe's defaults); WC-SAC at alpha 0.1 as the paper runs it,
-    # GMM-SSAC at the paper's alpha 0.5, our presets beside them, and SAC-Lag's critic dual beside the measured ones
+    # GMM-SSAC at the paper's alpha 0.5, our preset beside them, and SAC-Lag's critic dual beside the measured ones
     # (docs/losses.md): (algorithm, alpha, dual signal).
     rows = [
-        ("sac", None, None),
         ("sac_lag", None, None),
         ("sac_lag", None, "episode_cost"),
         ("sac_pid", None, None),
         ("wcsac", 0.1, None),
         ("cal", None, None),
         ("gmm_ssac", 0.5, None),
-        ("gmm_ssac_plus", None, None),  # ours, at its preset's alpha 0.5
         ("gmm_ssac_measured", None, None),  # ours, at its preset's alpha 0.5
     ]
     checkpoints = (f"checkpoint.interval_frames={min(frames, 20_000)}", f"eval.interval_frames={min(frames, 10_000)}")

@@ -37,6 +37,11 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     assert paper_runs.command(cell, tmp_path)[-1] == f"resume={tmp_path / cell.name}"
     names = [cell.name for cell in paper_runs.GRID.cells]
     assert len(names) == len(set(names)) and names[0].startswith("HopperVelocity")
+    # The SAC grid's rows: the paper's baselines, the measured multipliers and our preset, 5 seeds on HopperVelocity.
+    rows = ["sac_lag", "sac_lag-episode_cost", "sac_pid", "wcsac-a0.1", "cal", "gmm_ssac-a0.5", "gmm_ssac_measured"]
+    for env, seeds in (("HopperVelocity", 5), ("AntVelocity", 3), ("SafetyCarCircle1", 3)):
+        cells = [cell for cell in paper_runs.GRID.cells if cell.env == env]
+        assert sorted({cell.label for cell in cells}) == sorted(rows) and len(cells) == seeds * len(rows)
     # The grid's labels are the figures' labels (one helper names both).
     from torchrl_scvar.training.plot import run_label
 
