@@ -9,6 +9,13 @@ run cell by cell, each resumable from its checkpoint, with the small results of 
     python -m experiments.paper_runs report                       # the report and its figures into runs/paper_report/
     python -m experiments.paper_runs report --docs                # the same into docs/results.md and the README
 
+The grid runs from one frozen commit, :data:`GRID_COMMIT`, checked out beside main (the package imported from the
+worktree, the virtual environment and the run and result directories main's):
+
+    main=$PWD && git worktree add --detach ../grid 97c870b && cd ../grid
+    PYTHONPATH=$PWD "$main/.venv/bin/python" -m experiments.paper_runs run --parallel 2 --stop-after 150 \
+        --runs "$main/runs/paper" --results "$main/results/paper"
+
 Checkpoints live in the ignored run directory (``runs/paper/<cell>``); a stopped or killed cell resumes there, and
 its output goes to ``output.log`` there. A finished cell's outputs (its configuration, the eval and training-cost
 CSVs, a summary JSON) are copied to ``results/paper/<cell>/`` in the layout of a run directory, so the plots read
@@ -57,6 +64,9 @@ from torchrl_scvar.utils import command_line
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "results" / "paper"
+# The commit of main the grid's cells run from, in a detached worktree of their own (module docstring): every row on
+# one code, whatever main does meanwhile. A cell that names another commit ran on older code; the grid re-runs it.
+GRID_COMMIT = "97c870b"
 CSV_LOGS = "logs/train/scalars"
 WALL_LOG = "wall_seconds.csv"
 KEPT_LOGS = (
@@ -771,7 +781,8 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         "seeds each row shows the IQM and its 95% stratified-bootstrap interval (rliable). A row is within D when the",
         "upper end of its test-cost interval is at most D. Rows marked `old` ran before this protocol: 5 episodes",
         "per evaluation, no stochastic evaluation and no fall rate (their last 3 evaluations and training cost are",
-        "shown); the grid of the next round replaces them. `commits` names the commits a row's cells ran on.",
+        "shown); the grid of the next round replaces them. `commits` names the commits a row's cells ran on: the",
+        f"grid runs from {GRID_COMMIT}, and a row with another commit ran, in part, on older code that it re-runs.",
         "",
     ]
     pending = [cell.name for cell in GRID.cells if not (results / cell.name / "summary.json").is_file()]
@@ -858,6 +869,8 @@ def main(argv=None) -> None:
         for cell in cells:
             print(f"{state_of(cell, args.runs, args.results):8s} {cell.name}")
     elif args.action == "run":
+        if not (_git_commit() or "").startswith(GRID_COMMIT):
+            print(f"this checkout is not the grid's commit {GRID_COMMIT}: its cells will not join the committed rows")
         pending = [cell for cell in cells if state_of(cell, args.runs, args.results) != "done"]
         if not pending:
             print(

@@ -42,6 +42,8 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     for env, seeds in (("HopperVelocity", 5), ("AntVelocity", 3), ("SafetyCarCircle1", 3)):
         cells = [cell for cell in paper_runs.GRID.cells if cell.env == env]
         assert sorted({cell.label for cell in cells}) == sorted(rows) and len(cells) == seeds * len(rows)
+    # The docstring's worktree command checks out the grid's commit.
+    assert f"--detach ../grid {paper_runs.GRID_COMMIT} " in paper_runs.__doc__
     # The grid's labels are the figures' labels (one helper names both).
     from torchrl_scvar.training.plot import run_label
 
