@@ -700,7 +700,9 @@ def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], o
     from torchrl_scvar.training.plot import pyplot, save_figure
 
     plt = pyplot()
-    figure, axes = plt.subplots(1, len(statistics_by_env), figsize=(6.5 * len(statistics_by_env), 5), squeeze=False)
+    from matplotlib.ticker import FormatStrFormatter
+
+    figure, axes = plt.subplots(1, len(statistics_by_env), figsize=(9 * len(statistics_by_env), 5), squeeze=False)
     colours = plt.get_cmap("tab10")
     for axis, (env, (by_row, limit)) in zip(axes[0], statistics_by_env.items(), strict=True):
         for index, (label, row) in enumerate(by_row.items()):
@@ -721,12 +723,16 @@ def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], o
         axis.axvline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         axis.set_xscale("symlog", linthresh=max(limit, 1.0))
         axis.set_xlim(left=-1)
+        # Round ticks at D and its multiples: the log decades alone leave D's neighbourhood unlabelled.
+        high = axis.get_xlim()[1]
+        axis.set_xticks([t for t in (0, limit / 2, limit, 2 * limit, 4 * limit, 10 * limit, 20 * limit) if t <= high])
+        axis.xaxis.set_major_formatter(FormatStrFormatter("%g"))
         axis.set(
             title=f"{env}: final test return against test cost",
             xlabel="test episode cost (symlog: linear up to D)",
             ylabel="test return",
         )
-        axis.legend(fontsize=8, loc="best")
+        axis.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the panel, off the points
     return save_figure(figure, out / "results_return_cost.png")
 
 
