@@ -16,6 +16,9 @@ worktree, the virtual environment and the run and result directories main's):
     PYTHONPATH=$PWD "$main/.venv/bin/python" -m experiments.paper_runs run --parallel 2 --stop-after 150 \
         --runs "$main/runs/paper" --results "$main/results/paper"
 
+A cell whose result is committed counts as done; one that ran on another commit is re-run by first moving its result
+to ``results/superseded/<cell>-<commit>`` (with a line in that folder's README).
+
 Checkpoints live in the ignored run directory (``runs/paper/<cell>``); a stopped or killed cell resumes there, and
 its output goes to ``output.log`` there. A finished cell's outputs (its configuration, the eval and training-cost
 CSVs, a summary JSON) are copied to ``results/paper/<cell>/`` in the layout of a run directory, so the plots read

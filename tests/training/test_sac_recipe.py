@@ -290,14 +290,31 @@ def test_memmap_replay_buffer_and_tensorboard_logger(tmp_path):
     assert list((run_dir / "logs").rglob("events.out.tfevents.*"))
 
 
+def _wandb_record_bytes(path) -> bytes:
+    """An offline wandb run file's records, joined: the file is in LevelDB's log format, 32 KiB blocks where a
+    record crossing into the next block continues after a 7-byte fragment header, which would split a name in two."""
+    data, block = path.read_bytes(), 32768
+    return data[:block] + b"".join(data[start + 7 : start + block] for start in range(block, len(data), block))
+
+
 def test_wandb_logs_offline_by_default(tmp_path):
     run_dir = tmp_path / "run"
     run(toy_config(run_dir, "algorithm=sac", "logger.backend=wandb"))
     (record,) = (run_dir / "logs").rglob("offline-run-*/run-*.wandb")
+    records = _wandb_record_bytes(record)
     # The run file (wandb's protobuf records) holds every logged scalar by name.
-    assert all(name in record.read_bytes() for name in (b"eval/episode_cost", b"train/updates", b"loss/loss_actor"))
+    missing = [name for name in (b"eval/episode_cost", b"train/updates", b"loss/loss_actor") if name not in records]
+    assert not missing, f"{missing} not in {record} ({len(records)} bytes of records)"
     # The resolved values reach wandb's config, so runs can be filtered by algorithm or threshold there.
-    assert b"threshold" in record.read_bytes() and b"cost_limit" in record.read_bytes()
+    assert b"threshold" in records and b"cost_limit" in records
+
+
+def test_wandb_record_bytes_joins_a_name_split_at_a_block_boundary(tmp_path):
+    # A record's data crossing the 32 KiB boundary, with the fragment header (crc, length, type LAST) there.
+    path = tmp_path / "run.wandb"
+    path.write_bytes(b"x" * (32768 - 4) + b"loss" + b"\x12}\xb9\xe2\x0f\x00\x04" + b"/loss_actor" + b"y" * 10)
+    assert b"loss/loss_actor" not in path.read_bytes()
+    assert b"loss/loss_actor" in _wandb_record_bytes(path)
 
 
 @pytest.mark.slow
