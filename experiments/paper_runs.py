@@ -312,31 +312,39 @@ def end_cell(cell: Cell, runs: Path, results: Path, seconds: float, fresh: bool,
 
 def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_after: float | None) -> None:
     """Run the cells ``parallel`` at a time as local processes (one intra-op thread each); after ``stop_after``
-    minutes every running cell gets SIGTERM (it checkpoints at its next safe point and resumes next time) and no
-    new one starts."""
+    minutes, or on a SIGTERM to this process, every running cell gets SIGTERM (it checkpoints at its next safe point
+    and resumes next time) and no new one starts."""
     deadline = None if stop_after is None else time.monotonic() + 60 * stop_after
     queue, running, signalled = list(cells), {}, set()
     runs.mkdir(parents=True, exist_ok=True)
-    while queue or running:
-        while queue and len(running) < parallel and (deadline is None or time.monotonic() < deadline):
-            cell = queue.pop(0)
-            process, fresh = start_cell(cell, runs)
-            running[cell] = (process, time.monotonic(), fresh)
-            print(f"started {cell.name}", flush=True)
-        if deadline is not None and time.monotonic() >= deadline:
-            # Once per cell: a second SIGTERM means "stop now", which would skip the safe point's checkpoint.
-            for cell, (process, *_) in running.items():
-                if process.poll() is None and cell not in signalled:
-                    process.send_signal(signal.SIGTERM)
-                    signalled.add(cell)
-            queue.clear()
-        for cell, (process, started, fresh) in list(running.items()):
-            if process.poll() is None:
-                continue
-            del running[cell]
-            if end_cell(cell, runs, results, time.monotonic() - started, fresh, process.returncode):
-                print(_against_committed(cell, run_dir_of(cell, runs), results), flush=True)
-        time.sleep(1)
+    # A SIGTERM to this process stops it the way the deadline does: each cell at its safe point, its wall time logged.
+    terminated = []
+    previous = signal.signal(signal.SIGTERM, lambda *_: terminated.append(True))
+    try:
+        while queue or running:
+            if terminated:
+                deadline = time.monotonic()
+            while queue and len(running) < parallel and (deadline is None or time.monotonic() < deadline):
+                cell = queue.pop(0)
+                process, fresh = start_cell(cell, runs)
+                running[cell] = (process, time.monotonic(), fresh)
+                print(f"started {cell.name}", flush=True)
+            if deadline is not None and time.monotonic() >= deadline:
+                # Once per cell: a second SIGTERM means "stop now", which would skip the safe point's checkpoint.
+                for cell, (process, *_) in running.items():
+                    if process.poll() is None and cell not in signalled:
+                        process.send_signal(signal.SIGTERM)
+                        signalled.add(cell)
+                queue.clear()
+            for cell, (process, started, fresh) in list(running.items()):
+                if process.poll() is None:
+                    continue
+                del running[cell]
+                if end_cell(cell, runs, results, time.monotonic() - started, fresh, process.returncode):
+                    print(_against_committed(cell, run_dir_of(cell, runs), results), flush=True)
+            time.sleep(1)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _against_committed(cell: Cell, run_dir: Path, results: Path) -> str:

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import signal
 import sys
 from pathlib import Path
 
@@ -150,6 +151,24 @@ def test_a_stop_sends_one_sigterm_so_the_cell_reaches_its_safe_point(tmp_path, m
     cell = toy_grid().cells[0]
     paper_runs.run_local([cell], tmp_path / "runs", tmp_path / "results", parallel=1, stop_after=0.01)
     assert f"stopped {cell.name} (exit 1)" in capsys.readouterr().out
+
+
+def test_a_sigterm_to_the_runner_stops_its_cells_at_their_safe_point_and_logs_their_wall_time(
+    tmp_path, monkeypatch, capsys
+):
+    import os
+    import threading
+
+    script = "import signal, sys, time\ngot = []\nsignal.signal(signal.SIGTERM, lambda *_: got.append(1))\n"
+    script += "while not got: time.sleep(0.05)\nsys.exit(len(got))\n"
+    monkeypatch.setattr(paper_runs, "command", lambda cell, runs: [sys.executable, "-c", script])
+    cell = toy_grid().cells[0]
+    threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+    paper_runs.run_local([cell], tmp_path / "runs", tmp_path / "results", parallel=1, stop_after=None)
+    assert f"stopped {cell.name} (exit 1)" in capsys.readouterr().out
+    seconds, complete = paper_runs.wall_time(tmp_path / "runs" / cell.name)
+    assert complete and seconds >= 1.0
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the runner's handler is gone once it returns
 
 
 def test_a_run_of_done_cells_says_so_and_how_to_run_them_again(tmp_path, capsys):
