@@ -40,6 +40,7 @@ import signal
 import statistics
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
 from collections.abc import Sequence
@@ -313,13 +314,15 @@ def end_cell(cell: Cell, runs: Path, results: Path, seconds: float, fresh: bool,
 def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_after: float | None) -> None:
     """Run the cells ``parallel`` at a time as local processes (one intra-op thread each); after ``stop_after``
     minutes, or on a SIGTERM to this process, every running cell gets SIGTERM (it checkpoints at its next safe point
-    and resumes next time) and no new one starts."""
+    and resumes next time) and no new one starts. Python lets only the main thread handle signals: called from
+    another thread, only the deadline stops it."""
     deadline = None if stop_after is None else time.monotonic() + 60 * stop_after
     queue, running, signalled = list(cells), {}, set()
     runs.mkdir(parents=True, exist_ok=True)
     # A SIGTERM to this process stops it the way the deadline does: each cell at its safe point, its wall time logged.
     terminated = []
-    previous = signal.signal(signal.SIGTERM, lambda *_: terminated.append(True))
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, lambda *_: terminated.append(True)) if in_main_thread else None
     try:
         while queue or running:
             if terminated:
@@ -344,7 +347,8 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
                     print(_against_committed(cell, run_dir_of(cell, runs), results), flush=True)
             time.sleep(1)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def _against_committed(cell: Cell, run_dir: Path, results: Path) -> str:
@@ -426,16 +430,12 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
     """What one env's finished cells say, in words: each row's test and training costs against the limit (IQMs,
     :func:`row_statistics`), what its dual saw at the end (the critic's risk estimate against d, and kappa), and
     what the seeds do not allow yet."""
-    from omegaconf import OmegaConf
-
     from torchrl_scvar.objectives.lagrange import RISK_SIGNALS
     from torchrl_scvar.training.plot import read_scalar
-    from torchrl_scvar.training.settings import resolve_settings
 
     out = ["What these cells say:", ""]
     for label, row in by_row.items():
-        group, estimates = row["group"], row["estimates"]
-        settings = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
+        group, estimates, settings = row["group"], row["estimates"], row["settings"]
         cost = estimates["test_cost"][0]
         side = "over" if cost > limit else "under"
         line = (
@@ -623,9 +623,14 @@ def _interval(estimate: tuple[float, float, float] | None, digits: int = 1) -> s
 def row_statistics(rows: list[dict], results: Path, limit: float) -> dict[str, dict]:
     """Per row (label): its cells' scores (:func:`experiments.scores.cell_scores`, from the committed files) and the
     IQM with its 95% interval of each score that every seed has."""
+    from omegaconf import OmegaConf
+
+    from torchrl_scvar.training.settings import resolve_settings
+
     out = {}
     for label in sorted({s["label"] for s in rows}):
         group = [s for s in rows if s["label"] == label]
+        settings = resolve_settings(OmegaConf.load(results / group[0]["cell"] / "config.yaml"))
         scores = [cell_scores(results / s["cell"], s["frames"], limit) for s in group]
         values = {
             name: np.array([score[name] for score in scores])
@@ -639,25 +644,23 @@ def row_statistics(rows: list[dict], results: Path, limit: float) -> dict[str, d
             "values": values,
             "estimates": estimates,
             "protocol": "/".join(sorted(protocols)),
-            "multiplier": multiplier_of(results / group[0]["cell"]),
+            "settings": settings,
+            "multiplier": multiplier_of(settings),
         }
     return out
 
 
-def multiplier_of(cell_dir: Path) -> str:
-    """What drove a cell's multiplier: ``critic`` (Eq. 22 on replay pairs), a measured signal with its window of
-    N episodes, the PPO recipe's ``loss.dual_signal``, or ``-``."""
-    from omegaconf import OmegaConf
+def multiplier_of(settings) -> str:
+    """What drove a run's multiplier, from its :class:`~torchrl_scvar.training.settings.Settings`: ``critic`` (Eq. 22
+    on replay pairs), a measured signal with its window of N episodes, the PPO recipe's ``loss.dual_signal``, or
+    ``-``."""
+    from torchrl_scvar.objectives import PPO_ALGORITHMS
 
-    from torchrl_scvar.objectives import ALGORITHMS, PPO_ALGORITHMS
-    from torchrl_scvar.training.settings import resolve_settings
-
-    config = OmegaConf.load(cell_dir / "config.yaml")
-    if not {**ALGORITHMS, **PPO_ALGORITHMS}[config.algorithm].constrained:
+    if not settings.algorithm.constrained:
         return "-"
-    if config.algorithm in PPO_ALGORITHMS:  # SafePPOLoss's own signal
-        return config.loss.dual_signal
-    resolved = resolve_settings(config).resolved()
+    if settings.config["algorithm"] in PPO_ALGORITHMS:  # SafePPOLoss's own signal
+        return settings.config["loss"]["dual_signal"]
+    resolved = settings.resolved()
     signal = resolved["dual_signal"]
     return signal if signal == "critic" else f"{signal}, N = {resolved['dual_window']}"
 

@@ -43,8 +43,10 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     for env, seeds in (("HopperVelocity", 5), ("AntVelocity", 3), ("SafetyCarCircle1", 3)):
         cells = [cell for cell in paper_runs.GRID.cells if cell.env == env]
         assert sorted({cell.label for cell in cells}) == sorted(rows) and len(cells) == seeds * len(rows)
-    # The docstring's worktree command checks out the grid's commit.
+    # The docstring's worktree command checks out the grid's commit, and the README names it.
     assert f"--detach ../grid {paper_runs.GRID_COMMIT} " in paper_runs.__doc__
+    readme = " ".join((paper_runs.ROOT / "README.md").read_text().split())
+    assert f"runs seven rows from one frozen commit, {paper_runs.GRID_COMMIT}:" in readme
     # The grid's labels are the figures' labels (one helper names both).
     from torchrl_scvar.training.plot import run_label
 
@@ -70,10 +72,9 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     ],
 )
 def test_the_report_names_what_drove_each_cells_multiplier(tmp_path, recipe, overrides, multiplier):
-    from omegaconf import OmegaConf
+    from torchrl_scvar.training.settings import resolve_settings
 
-    OmegaConf.save(toy_config(tmp_path, *overrides, recipe=recipe), tmp_path / "config.yaml")
-    assert paper_runs.multiplier_of(tmp_path) == multiplier
+    assert paper_runs.multiplier_of(resolve_settings(toy_config(tmp_path, *overrides, recipe=recipe))) == multiplier
 
 
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):
@@ -169,6 +170,27 @@ def test_a_sigterm_to_the_runner_stops_its_cells_at_their_safe_point_and_logs_th
     seconds, complete = paper_runs.wall_time(tmp_path / "runs" / cell.name)
     assert complete and seconds >= 1.0
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the runner's handler is gone once it returns
+
+
+def test_the_runner_called_from_a_worker_thread_stops_at_its_deadline(tmp_path, monkeypatch, capsys):
+    import threading
+
+    script = "import signal, sys, time\ngot = []\nsignal.signal(signal.SIGTERM, lambda *_: got.append(1))\n"
+    script += "while not got: time.sleep(0.05)\nsys.exit(len(got))\n"
+    monkeypatch.setattr(paper_runs, "command", lambda cell, runs: [sys.executable, "-c", script])
+    cell, errors = toy_grid().cells[0], []
+
+    def run():
+        try:
+            paper_runs.run_local([cell], tmp_path / "runs", tmp_path / "results", parallel=1, stop_after=0.01)
+        except Exception as error:  # noqa: BLE001 - the thread's failure is the test's
+            errors.append(error)
+
+    worker = threading.Thread(target=run)
+    worker.start()
+    worker.join(60)
+    assert not errors and not worker.is_alive()
+    assert f"stopped {cell.name} (exit 1)" in capsys.readouterr().out
 
 
 def test_a_run_of_done_cells_says_so_and_how_to_run_them_again(tmp_path, capsys):
