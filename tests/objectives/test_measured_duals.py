@@ -107,7 +107,8 @@ def test_bad_settings_are_refused(kwargs, message):
 
 @pytest.mark.parametrize("signal", ["episode_risk", "pid_risk"])
 def test_a_risk_signal_needs_a_preset_with_a_risk_level_and_a_measured_signal_needs_d(signal):
-    with pytest.raises(ValueError, match=f"{signal}' reads the preset's risk level on the episode costs; 'sac_lag'"):
+    refusal = f"{signal}' does not apply to 'sac_lag': {signal} reads the preset's risk level on the episode costs"
+    with pytest.raises(ValueError, match=refusal):
         make_loss("sac_lag", dual_signal=signal, cost_limit=25.0)
     with pytest.raises(ValueError, match="needs cost_limit, the episodic limit D"):
         make_loss("sac_lag", dual_signal="episode_cost", cost_limit=None)

@@ -223,7 +223,7 @@ def test_a_budget_that_ends_inside_the_warmup_is_refused_before_work(tmp_path):
         (["algorithm=cal", "loss.weight_floor=0.1"], "loss.weight_floor: no effect for algorithm=cal"),
         (["algorithm=ppo_lag"], "algorithm='ppo_lag' is a preset of recipes/ppo_scvar.py: run it there"),
         (["algorithm=sac_lag", "loss.dual_signal=episode_risk"], "loss.dual_signal: no effect for algorithm=sac_lag"),
-        (["algorithm=sac_lag", "loss.dual_signal=pid_risk"], "pid_risk reads the preset's risk level, and its risk"),
+        (["algorithm=sac_lag", "loss.dual_signal=pid_risk"], "pid_risk reads the preset's risk level on the episode"),
         (["algorithm=sac_lag", "loss.dual_window=5"], "loss.dual_window: no effect for algorithm=sac_lag (it is a"),
         (["loss.dual_signal=episode_costs"], "loss.dual_signal='episode_costs' is not one of ['critic', 'episode_"),
         (["loss.dual_signal=pid", "loss.dual_window=0"], "loss.dual_window=0 must be >= 1"),

@@ -26,12 +26,11 @@ from torchrl_scvar.objectives.lagrange import (
     MeasuredMultiplier,
     StatewiseLagrange,
 )
-from torchrl_scvar.objectives.options import ConstraintOptions
+from torchrl_scvar.objectives.options import ConstraintOptions, risk_signal_problem
 from torchrl_scvar.objectives.presets import (
     ALGORITHMS,
     PPO_ALGORITHMS,
     RISKS,
-    TAIL_RISKS,
     Algorithm,
     check_algorithm,
 )
@@ -234,18 +233,14 @@ def _make_measured(algorithm: str, spec: Algorithm, options: ConstraintOptions, 
             f"dual_signal={options.dual_signal!r} needs cost_limit, the episodic limit D its measured episode costs "
             "are held to (task_constraint(env, gamma).cost_limit for a known env)."
         )
-    reads_risk = options.dual_signal in RISK_SIGNALS
-    if reads_risk and spec.risk not in TAIL_RISKS:
-        raise ValueError(
-            f"dual_signal={options.dual_signal!r} reads the preset's risk level on the episode costs; "
-            f"{algorithm!r}'s risk ({spec.risk}) has none: use 'episode_cost' or 'pid'."
-        )
+    if reason := risk_signal_problem(options.dual_signal, spec):
+        raise ValueError(f"dual_signal={options.dual_signal!r} does not apply to {algorithm!r}: {reason}.")
     return MeasuredMultiplier(
         options.dual_signal,
         check_nonnegative_number(cost_limit, "cost_limit"),
         window=options.dual_window,
         warmup_frames=options.dual_warmup_frames,
-        risk_level=alpha if reads_risk else None,
+        risk_level=alpha if options.dual_signal in RISK_SIGNALS else None,
     )
 
 

@@ -23,8 +23,8 @@ from torchrl_scvar.mixture import DEFAULT_MIN_SCALE, SAMPLING_METHODS
 from torchrl_scvar.modules import POSITIVE_MAPS
 from torchrl_scvar.objectives.constraint import DUALS, STATEWISE_THRESHOLDS, discounted_threshold
 from torchrl_scvar.objectives.cost_critics import REGRESSIONS
-from torchrl_scvar.objectives.lagrange import MEASURED_SIGNALS
-from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, RISKS, Algorithm
+from torchrl_scvar.objectives.lagrange import MEASURED_SIGNALS, RISK_SIGNALS
+from torchrl_scvar.objectives.presets import ACTOR_RISKS, PRESET_OPTIONS, RISKS, TAIL_RISKS, Algorithm
 
 __all__ = [
     "OPTION_SCOPES",
@@ -32,6 +32,7 @@ __all__ = [
     "TaskConstraint",
     "ignored_by_preset",
     "option_keys",
+    "risk_signal_problem",
     "task_constraint",
 ]
 
@@ -105,6 +106,17 @@ def ignored_by_preset(option: str, algorithm: Algorithm, dual: str, signal: str)
         return f"its policy step, {algorithm.policy_step}, reads only the tail level alpha"
     scope = {field.name: field for field in dataclasses.fields(ConstraintOptions)}[option].metadata["scope"]
     return OPTION_SCOPES[scope](algorithm, dual, signal)
+
+
+def risk_signal_problem(signal: str, algorithm: Algorithm) -> str | None:
+    """Why the measured multiplier's ``signal`` cannot drive ``algorithm``'s dual, or None: a risk signal takes the
+    preset's CVaR level on the window's episode costs, which a risk without a tail level lacks."""
+    if signal in RISK_SIGNALS and algorithm.risk not in TAIL_RISKS:
+        return (
+            f"{signal} reads the preset's risk level on the episode costs, and its risk, {algorithm.risk}, has none: "
+            "use 'episode_cost' or 'pid'"
+        )
+    return None
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,7 @@ from torchrl_scvar._validation import Choice, Number, Switch
 from torchrl_scvar.bellman_em import compiled_em_problem
 from torchrl_scvar.envs import ENVS
 from torchrl_scvar.objectives import ALGORITHMS, DUAL_SIGNALS, PPO_ALGORITHMS, Algorithm
-from torchrl_scvar.objectives.lagrange import RISK_SIGNALS
-from torchrl_scvar.objectives.options import ignored_by_preset, option_keys
-from torchrl_scvar.objectives.presets import TAIL_RISKS
+from torchrl_scvar.objectives.options import ignored_by_preset, option_keys, risk_signal_problem
 from torchrl_scvar.training.factories import COLLECTORS, LOGGERS, STORAGES
 
 __all__ = ["RECIPES", "ConfigError", "Recipe", "validate_config"]
@@ -244,9 +242,7 @@ def ignored_option(key: str, name: str, algorithm: Algorithm, config: Mapping) -
     signal = config["loss"].get("dual_signal") or preset.get("dual_signal", "critic")
     if reason := ignored_by_preset(option.name, algorithm, dual, signal):
         return reason
-    if key == "loss.dual_signal" and signal in RISK_SIGNALS and algorithm.risk not in TAIL_RISKS:
-        return f"{signal} reads the preset's risk level, and its risk, {algorithm.risk}, has none"
-    return None
+    return risk_signal_problem(signal, algorithm) if key == "loss.dual_signal" else None
 
 
 def _device_problem(key: str, value) -> str | None:
