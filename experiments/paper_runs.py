@@ -17,7 +17,8 @@ worktree, the virtual environment and the run and result directories main's):
         --runs "$main/runs/paper" --results "$main/results/paper"
 
 A cell whose result is committed counts as done; one that ran on another commit is re-run by first moving its result
-to ``results/superseded/<cell>-<commit>`` (with a line in that folder's README).
+to ``results/superseded/<cell>-<commit>`` (with a line in that folder's README), unless that commit's training code is
+the grid's (:data:`SAME_TRAINING_CODE`).
 
 Checkpoints live in the ignored run directory (``runs/paper/<cell>``); a stopped or killed cell resumes there, and
 its output goes to ``output.log`` there. A finished cell's outputs (its configuration, the eval and training-cost
@@ -69,8 +70,19 @@ from torchrl_scvar.utils import command_line
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ROOT / "results" / "paper"
 # The commit of main the grid's cells run from, in a detached worktree of their own (module docstring): every row on
-# one code, whatever main does meanwhile. A cell that names another commit ran on older code; the grid re-runs it.
+# one code, whatever main does meanwhile. A cell that names another commit ran on older code, which the grid re-runs
+# unless that commit's training code is the grid's (SAME_TRAINING_CODE).
 GRID_COMMIT = "97c870b"
+# Commits whose training code is the grid's: their torchrl_scvar/ and recipes/ differ from GRID_COMMIT's only in
+# docstrings, the presets' descriptions and the files named here, which no update reads (tests/experiments checks it
+# on the git history).
+# Their cells count as the grid's, and the grid does not re-run them.
+SAME_TRAINING_CODE: dict[str, dict[str, str]] = {
+    "32756db": {
+        "torchrl_scvar/training/plot.py": "a threshold line's style",
+        "torchrl_scvar/training/settings.py": "the resolved record written beside a run names dual_window",
+    },
+}
 CSV_LOGS = "logs/train/scalars"
 WALL_LOG = "wall_seconds.csv"
 KEPT_LOGS = (
@@ -666,8 +678,9 @@ def multiplier_of(settings) -> str:
 
 
 def _commits(group: list[dict]) -> str:
-    """The commits a row's cells ran on, short, each once."""
-    return ", ".join(sorted({summary.get("commit", "?")[:7] for summary in group}))
+    """The commits a row's cells ran on, short, each once; ``(= grid)`` after one whose training code is the grid's."""
+    commits = sorted({summary.get("commit", "?")[:7] for summary in group})
+    return ", ".join(f"{c} (= grid)" if c in SAME_TRAINING_CODE else c for c in commits)
 
 
 def _within(row: dict, limit: float) -> bool | None:
@@ -802,7 +815,10 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         "upper end of its test-cost interval is at most D. Rows marked `old` ran before this protocol: 5 episodes",
         "per evaluation, no stochastic evaluation and no fall rate (their last 3 evaluations and training cost are",
         "shown); the grid of the next round replaces them. `commits` names the commits a row's cells ran on: the",
-        f"grid runs from {GRID_COMMIT}, and a row with another commit ran, in part, on older code that it re-runs.",
+        f"grid runs from {GRID_COMMIT}, and a row with another commit ran, in part, on older code that it re-runs;",
+        "`(= grid)` marks a commit whose training code is the grid's (its package and recipes differ only in",
+        "docstrings, the presets' descriptions, a plot's style and the record written beside a run:",
+        "`SAME_TRAINING_CODE`).",
         "",
     ]
     pending = [cell.name for cell in GRID.cells if not (results / cell.name / "summary.json").is_file()]

@@ -172,6 +172,51 @@ def test_a_sigterm_to_the_runner_stops_its_cells_at_their_safe_point_and_logs_th
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the runner's handler is gone once it returns
 
 
+def _code_without_documentation(source: str) -> str:
+    """The module's syntax tree without its docstrings and its presets' descriptions (``Algorithm``'s first
+    field, which only listings print)."""
+    import ast
+
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body:
+            first = body[0]
+            if (
+                isinstance(first, ast.Expr)
+                and isinstance(first.value, ast.Constant)
+                and isinstance(first.value.value, str)
+            ):
+                node.body = body[1:] or [ast.Pass()]
+        if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "Algorithm" and node.args:
+            node.args[0] = ast.Constant("")
+    return ast.dump(tree)
+
+
+def _git(*args: str) -> str:
+    import subprocess
+
+    return subprocess.run(["git", *args], cwd=paper_runs.ROOT, capture_output=True, text=True, check=True).stdout
+
+
+@pytest.mark.parametrize("commit", sorted(paper_runs.SAME_TRAINING_CODE))
+def test_a_commit_counted_as_the_grids_code_differs_from_it_only_in_docstrings_and_the_named_files(commit):
+    import subprocess
+
+    for revision in (commit, paper_runs.GRID_COMMIT):
+        if subprocess.run(["git", "cat-file", "-e", f"{revision}^{{commit}}"], cwd=paper_runs.ROOT).returncode:
+            pytest.skip(f"this clone's history lacks {revision}")
+    named = paper_runs.SAME_TRAINING_CODE[commit]
+    changed = _git("diff", "--name-only", commit, paper_runs.GRID_COMMIT, "--", "torchrl_scvar", "recipes").split()
+    assert set(named) <= set(changed), "a named file no longer differs: drop it from SAME_TRAINING_CODE"
+    for path in set(changed) - set(named):
+        old, new = (_git("show", f"{revision}:{path}") for revision in (commit, paper_runs.GRID_COMMIT))
+        if path.endswith(".py"):
+            assert _code_without_documentation(old) == _code_without_documentation(new), f"{path} differs in code"
+        else:
+            assert old == new, f"{path} differs"
+
+
 def test_the_runner_called_from_a_worker_thread_stops_at_its_deadline(tmp_path, monkeypatch, capsys):
     import threading
 
