@@ -364,21 +364,19 @@ def run_local(cells: list[Cell], runs: Path, results: Path, parallel: int, stop_
 
 
 def _against_committed(cell: Cell, run_dir: Path, results: Path) -> str:
-    """The finished cell's final test return and cost beside the committed results of its row (every seed but
-    itself), and its curves drawn into its run directory."""
+    """The finished cell's final test return and cost beside the finished cells of its row (every other seed, in
+    ``results`` and in this checkout's committed results: a grid run from its worktree writes into main's), and its
+    curves drawn into its run directory."""
     from torchrl_scvar.training.plot import plot_curves
 
     mine = json.loads((results / cell.name / "summary.json").read_text())
     row = f"{cell.env}-{cell.label or cell.algorithm}-s*-{cell.frames // 1000}k/summary.json"
-    committed = [
-        json.loads(p.read_text())
-        for p in sorted(COMMITTED.glob(row))
-        if p.parent.resolve() != (results / cell.name).resolve()
-    ]
+    others = {p.parent.name: p for base in (COMMITTED, results) for p in base.glob(row) if p.parent.name != cell.name}
+    finished = [json.loads(others[name].read_text()) for name in sorted(others)]
     text = f"  final test return {mine['final_test_return']:.1f}, cost {mine['final_test_cost']:.1f}"
-    if committed:
-        seeds = ", ".join(f"s{o['seed']} {o['final_test_return']:.1f} / {o['final_test_cost']:.1f}" for o in committed)
-        text += f"; committed results of its row (return / cost): {seeds}"
+    if finished:
+        seeds = ", ".join(f"s{o['seed']} {o['final_test_return']:.1f} / {o['final_test_cost']:.1f}" for o in finished)
+        text += f"; the other seeds of its row (return / cost): {seeds}"
     return text + f"\n  its curves: {plot_curves([results / cell.name], run_dir)}"
 
 

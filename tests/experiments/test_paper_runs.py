@@ -137,6 +137,28 @@ def test_cells_run_in_parallel_resume_after_a_stop_and_rebuild_the_report(tmp_pa
     assert len(costs) >= 2 and f"| {100 * (costs > ENVS['RiskToy'].cost_limit).mean():.0f}% |" in row
 
 
+def test_a_finished_cell_is_shown_beside_every_other_seed_of_its_row_in_main_and_in_its_results(tmp_path, monkeypatch):
+    import torchrl_scvar.training.plot
+
+    def finish(base: Path, seed: int) -> paper_runs.Cell:
+        cell = paper_runs.Cell("HopperVelocity", "wcsac", seed, 100_000, ("loss.alpha=0.1",), "wcsac-a0.1")
+        (base / cell.name).mkdir(parents=True)
+        summary = {"seed": seed, "final_test_return": 100.0 + seed, "final_test_cost": float(seed)}
+        (base / cell.name / "summary.json").write_text(json.dumps(summary))
+        return cell
+
+    # A grid run from its worktree: the checkout's committed results lack what main committed since.
+    monkeypatch.setattr(paper_runs, "COMMITTED", tmp_path / "worktree")
+    monkeypatch.setattr(torchrl_scvar.training.plot, "plot_curves", lambda dirs, out: out / "curves.png")
+    finish(tmp_path / "worktree", 0)
+    for seed in (0, 1, 3):
+        finish(tmp_path / "main", seed)
+    cell = finish(tmp_path / "main", 4)
+    text = paper_runs._against_committed(cell, tmp_path / "run", tmp_path / "main")
+    assert "final test return 104.0, cost 4.0; the other seeds of its row (return / cost): " in text
+    assert "s0 100.0 / 0.0, s1 101.0 / 1.0, s3 103.0 / 3.0\n" in text
+
+
 def test_a_stop_sends_one_sigterm_so_the_cell_reaches_its_safe_point(tmp_path, monkeypatch, capsys):
     # A stand-in for a recipe: its safe point comes 3 s after the first SIGTERM (a second one would mean "stop now");
     # it exits with the number of SIGTERMs it received.
