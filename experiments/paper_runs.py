@@ -812,7 +812,7 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         "seeds each row shows the IQM and its 95% stratified-bootstrap interval (rliable). A row is within D when the",
         "upper end of its test-cost interval is at most D. Rows marked `old` ran before this protocol: 5 episodes",
         "per evaluation, no stochastic evaluation and no fall rate (their last 3 evaluations and training cost are",
-        "shown); the grid of the next round replaces them. `commits` names the commits a row's cells ran on: the",
+        "shown); the grid re-runs them. `commits` names the commits a row's cells ran on: the",
         f"grid runs from {GRID_COMMIT}, and a row with another commit ran, in part, on older code that it re-runs;",
         "`(= grid)` marks a commit whose training code is the grid's (its package and recipes differ only in",
         "docstrings, the presets' descriptions, a plot's style and the record written beside a run:",
