@@ -19,7 +19,7 @@ import torch
 from torchrl.objectives import SoftUpdate
 
 from torchrl_scvar.envs import make_env
-from torchrl_scvar.objectives import CPPOLoss, CVaRCPOLoss, SDACLoss
+from torchrl_scvar.objectives import CPPOLoss, CVaRCPOLoss, SDACLoss, SRCPOLoss
 from torchrl_scvar.training import Run, exit_on_config_error, exit_with_help_if_asked
 from torchrl_scvar.training.factories import compile_update, make_collector, make_optimizer, make_ppo_loss
 
@@ -64,7 +64,7 @@ def train(config, overrides: Sequence[str] = ()) -> dict[str, float]:
             out = update(data[indices])
             run.updates += 1
         else:
-            if isinstance(loss, (CPPOLoss, CVaRCPOLoss, SDACLoss)):  # their once-a-batch step (SRCPO's too)
+            if isinstance(loss, (CPPOLoss, CVaRCPOLoss, SDACLoss, SRCPOLoss)):  # their once-a-batch step
                 loss.after_epochs(data)
         collector.update_policy_weights_()
         run.log_batch(data, out, None if out is None else loss.diagnostics(data))

@@ -149,6 +149,7 @@ def objective_and_risk(loss, batch, seed=0):
 @pytest.mark.parametrize("threshold, measure", [(1e6, 0), (1e-3, 1)])
 def test_the_trust_region_step_raises_the_objective_when_feasible_and_lowers_the_risk_when_not(threshold, measure):
     loss, policy = make_loss(threshold=threshold)
+    assert not hasattr(loss, "recovery_margin")  # SDAC's; the reference's MultiTROptimizer recovers without one
     data = loss.compute_advantages(rollout(policy))
     batch = data.reshape(-1)
     for _ in range(3):

@@ -12,6 +12,7 @@ gradient there), and :meth:`SDACLoss.after_epochs` takes the policy's trust-regi
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -37,47 +38,10 @@ def sdac_constraint(quantiles: Tensor, alpha: float) -> Tensor:
     return gaussian_cvar(quantiles.mean(), quantiles.std(), alpha)
 
 
-class SDACLoss(ConstraintHost, LossModule):
-    """SDAC's critics and trust-region step (see the module docstring).
-
-    Args:
-        actor_network: the tanh-Gaussian actor (writes ``loc`` and ``scale``, its base Normal's, in which the KL is
-            taken as the reference's).
-        qvalue_network: Q(s, a) of the reward, writing ``state_action_value``.
-        constraint: a :class:`~torchrl_scvar.objectives.QuantileCostCritic` over ``["observation", "action"]``, alpha
-            (its risk's tail level) and d; its dual weight is not used.
-
-    Keyword Args:
-        gamma: the reward's discount (the cost's is the constraint's).
-        max_kl: the trust region's radius (the reference's 0.001).
-        damping: added to the Fisher matrix (0.01).
-        cg_iterations: conjugate-gradient steps per solve (10).
-        recovery_margin: added to the violation of a recovery step (the reference's d).
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_scvar.envs import make_env
-        >>> from torchrl_scvar.modules import make_actor, make_qvalue
-        >>> from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss
-        >>> env = make_env("RiskToy", num_envs=4, seed=0)
-        >>> observation_dim = env.observation_spec["observation"].shape[-1]
-        >>> actor = make_actor(observation_dim, env.action_spec_unbatched, (32,), return_log_prob=True)
-        >>> loss = make_safe_ppo_loss(
-        ...     "sdac",
-        ...     actor,
-        ...     make_qvalue(observation_dim, 1, (32,)),
-        ...     observation_dim=observation_dim,
-        ...     threshold=0.5,
-        ...     options=ConstraintOptions(hidden=(32,)),
-        ... )
-        >>> with torch.no_grad():  # once per collected batch: the critics' targets
-        ...     batch = loss.compute_advantages(env.rollout(8, actor, break_when_any_done=False))
-        >>> sorted(loss(batch.reshape(-1)).keys())  # the epochs' minibatch losses
-        ['loss_cost_critic', 'loss_critic']
-        >>> loss.after_epochs(batch)  # then the policy's trust-region step
-        >>> bool(loss.diagnostics(batch)["kl"] <= 1.5 * loss.max_kl)
-        True
-    """
+class _TrustRegionCriticsLoss(ConstraintHost, LossModule):
+    """A Q critic of the reward and a quantile critic of the cost, both over (s, a) and regressed on targets fixed
+    once per batch, and a policy step after the epochs whose constraint and step a subclass gives
+    (:meth:`_constrained_step`): SDAC's and SRCPO's common part."""
 
     @dataclass
     class _AcceptedKeys:
@@ -117,10 +81,9 @@ class SDACLoss(ConstraintHost, LossModule):
         max_kl: float = 0.001,
         damping: float = 0.01,
         cg_iterations: int = 10,
-        recovery_margin: float | None = None,
     ) -> None:
         if not isinstance(constraint, CostConstraint) or not isinstance(constraint.cost_critic, QuantileCostCritic):
-            raise ValueError("SDACLoss needs a CostConstraint with a QuantileCostCritic.")
+            raise ValueError(f"{type(self).__name__} needs a CostConstraint with a QuantileCostCritic.")
         if not max_kl > 0:
             raise ValueError(f"max_kl must be > 0; got {max_kl}.")
         super().__init__()
@@ -130,9 +93,10 @@ class SDACLoss(ConstraintHost, LossModule):
         self._register_constraint(constraint)
         keys = self.tensor_keys
         if set(self.cost_critic_network.in_keys) != {keys.observation, keys.action}:
-            raise ValueError(f"SDAC's cost critic is over (s, a); it reads {self.cost_critic_network.in_keys}.")
+            raise ValueError(
+                f"{type(self).__name__}'s cost critic is over (s, a); it reads {self.cost_critic_network.in_keys}."
+            )
         self.gamma, self.max_kl, self.damping, self.cg_iterations = gamma, max_kl, damping, cg_iterations
-        self.recovery_margin = constraint.threshold if recovery_margin is None else recovery_margin
         self._last = {key: torch.zeros(()) for key in ("risk", "objective", "recovery", "kl")}
 
     @property
@@ -186,7 +150,9 @@ class SDACLoss(ConstraintHost, LossModule):
 
     def after_epochs(self, tensordict: TensorDictBase) -> None:
         """The policy's trust-region step on the batch's states, from the actor as it stands (the old policy)."""
-        batch = tensordict.reshape(-1)
+        self._policy_step(tensordict.reshape(-1))
+
+    def _policy_step(self, batch: TensorDictBase) -> None:
         params = self.actor_network_params
         leaves = list(params.values(True, True))
         distribution, current = self._distribution(batch, params)
@@ -194,19 +160,23 @@ class SDACLoss(ConstraintHost, LossModule):
         states = batch.select(self.tensor_keys.observation).copy()
         states.set(self.tensor_keys.action, distribution.rsample())
         objective = self._q(states, self.critic_network_params.detach()).mean()
-        quantiles = self._cost_critic_output(states, self.cost_critic_network_params.detach())
-        risk = sdac_constraint(quantiles.get(self.constraint.cost_critic.out_keys[0]), self.alpha)
         kl = _normal_kl(old, current, self.tensor_keys).mean()
-        step = constrained_trust_region_step(
-            _flat_grad(objective, leaves),
-            [_flat_grad(risk, leaves)],
-            [risk.item() - self.constraint.threshold],
-            fisher_vector_product(kl, leaves, self.damping),
-            self.max_kl,
-            cg_iterations=self.cg_iterations,
-            recovery_margin=self.recovery_margin,
+        risk, step = self._constrained_step(
+            batch, states, leaves, _flat_grad(objective, leaves), fisher_vector_product(kl, leaves, self.damping)
         )
         self._take_step(batch, leaves, step, old, risk, objective)
+
+    def _constrained_step(
+        self,
+        batch: TensorDictBase,
+        states: TensorDictBase,
+        leaves: list[Tensor],
+        gradient: Tensor,
+        fisher_product: Callable[[Tensor], Tensor],
+    ) -> tuple[Tensor, TrustRegionStep]:
+        """The constraint's value at ``states`` (the batch's, with actions of the policy) and the step that raises
+        the objective (its gradient ``[P]`` in ``leaves``) within the KL ball (``fisher_product``) under it."""
+        raise NotImplementedError
 
     @torch.no_grad()
     def _take_step(
@@ -236,6 +206,94 @@ class SDACLoss(ConstraintHost, LossModule):
         """The last trust-region step's constraint value (``risk``), objective, whether it was a recovery step and
         the KL it moved the policy by."""
         return TensorDict(dict(self._last), [])
+
+
+class SDACLoss(_TrustRegionCriticsLoss):
+    """SDAC's critics and trust-region step (see the module docstring).
+
+    Args:
+        actor_network: the tanh-Gaussian actor (writes ``loc`` and ``scale``, its base Normal's, in which the KL is
+            taken as the reference's).
+        qvalue_network: Q(s, a) of the reward, writing ``state_action_value``.
+        constraint: a :class:`~torchrl_scvar.objectives.QuantileCostCritic` over ``["observation", "action"]``, alpha
+            (its risk's tail level) and d; its dual weight is not used.
+
+    Keyword Args:
+        gamma: the reward's discount (the cost's is the constraint's).
+        max_kl: the trust region's radius (the reference's 0.001).
+        damping: added to the Fisher matrix (0.01).
+        cg_iterations: conjugate-gradient steps per solve (10).
+        recovery_margin: added to the violation of a recovery step (the reference's d).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_scvar.envs import make_env
+        >>> from torchrl_scvar.modules import make_actor, make_qvalue
+        >>> from torchrl_scvar.objectives import ConstraintOptions, make_safe_ppo_loss
+        >>> env = make_env("RiskToy", num_envs=4, seed=0)
+        >>> observation_dim = env.observation_spec["observation"].shape[-1]
+        >>> actor = make_actor(observation_dim, env.action_spec_unbatched, (32,), return_log_prob=True)
+        >>> loss = make_safe_ppo_loss(
+        ...     "sdac",
+        ...     actor,
+        ...     make_qvalue(observation_dim, 1, (32,)),
+        ...     observation_dim=observation_dim,
+        ...     threshold=0.5,
+        ...     options=ConstraintOptions(hidden=(32,)),
+        ... )
+        >>> with torch.no_grad():  # once per collected batch: the critics' targets
+        ...     batch = loss.compute_advantages(env.rollout(8, actor, break_when_any_done=False))
+        >>> sorted(loss(batch.reshape(-1)).keys())  # the epochs' minibatch losses
+        ['loss_cost_critic', 'loss_critic']
+        >>> loss.after_epochs(batch)  # then the policy's trust-region step
+        >>> bool(loss.diagnostics(batch)["kl"] <= 1.5 * loss.max_kl)
+        True
+    """
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        qvalue_network: TensorDictModule,
+        constraint: CostConstraint,
+        *,
+        gamma: float = 0.99,
+        max_kl: float = 0.001,
+        damping: float = 0.01,
+        cg_iterations: int = 10,
+        recovery_margin: float | None = None,
+    ) -> None:
+        super().__init__(
+            actor_network,
+            qvalue_network,
+            constraint,
+            gamma=gamma,
+            max_kl=max_kl,
+            damping=damping,
+            cg_iterations=cg_iterations,
+        )
+        self.recovery_margin = constraint.threshold if recovery_margin is None else recovery_margin
+
+    def _constrained_step(
+        self,
+        batch: TensorDictBase,
+        states: TensorDictBase,
+        leaves: list[Tensor],
+        gradient: Tensor,
+        fisher_product: Callable[[Tensor], Tensor],
+    ) -> tuple[Tensor, TrustRegionStep]:
+        """SDAC's pooled Gaussian CVaR (:func:`sdac_constraint`) and its step, with the recovery margin."""
+        quantiles = self._cost_critic_output(states, self.cost_critic_network_params.detach())
+        risk = sdac_constraint(quantiles.get(self.constraint.cost_critic.out_keys[0]), self.alpha)
+        step = constrained_trust_region_step(
+            gradient,
+            [_flat_grad(risk, leaves)],
+            [risk.item() - self.constraint.threshold],
+            fisher_product,
+            self.max_kl,
+            cg_iterations=self.cg_iterations,
+            recovery_margin=self.recovery_margin,
+        )
+        return risk, step
 
 
 def _flat_grad(value: Tensor, leaves: list[Tensor]) -> Tensor:

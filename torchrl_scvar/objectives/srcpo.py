@@ -21,7 +21,7 @@ policy acts with (:meth:`SRCPOLoss.acting_policy` writes it beside the observati
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -32,9 +32,9 @@ from torch import Tensor, nn
 
 from torchrl_scvar.modules import TruncatedNormalSampler
 from torchrl_scvar.objectives.constraint import CostConstraint
-from torchrl_scvar.objectives.sdac import SDACLoss, _flat_grad, _normal_kl
+from torchrl_scvar.objectives.sdac import _flat_grad, _TrustRegionCriticsLoss
 from torchrl_scvar.risk import check_spectrum, spectral_risk_dual
-from torchrl_scvar.trust_region import fisher_vector_product, multi_target_trust_region_step
+from torchrl_scvar.trust_region import TrustRegionStep, multi_target_trust_region_step
 
 __all__ = ["CVAR_NUM_BETAS", "SRCPOLoss", "cvar_spectrum", "srcpo_risk_surrogate"]
 
@@ -68,7 +68,7 @@ def srcpo_risk_surrogate(
     return (weight * quantiles).mean()
 
 
-class SRCPOLoss(SDACLoss):
+class SRCPOLoss(_TrustRegionCriticsLoss):
     """SRCPO's critics, trust-region step and outer step on beta (see the module docstring).
 
     Args:
@@ -115,7 +115,7 @@ class SRCPOLoss(SDACLoss):
     """
 
     @dataclass
-    class _AcceptedKeys(SDACLoss._AcceptedKeys):
+    class _AcceptedKeys(_TrustRegionCriticsLoss._AcceptedKeys):
         """SDAC's keys, with ``observation`` the networks' input (the environment's observation, ``env_observation``,
         with ``risk_beta`` appended), and ``discounted_episode_cost`` and ``episode_steps`` (the episode's
         discounted cost before each step and the step's index)."""
@@ -214,31 +214,32 @@ class SRCPOLoss(SDACLoss):
         self._beta_step(batch)
         self.beta_sampler.resample()
 
-    def _policy_step(self, batch: TensorDictBase) -> None:
+    def _constrained_step(
+        self,
+        batch: TensorDictBase,
+        states: TensorDictBase,
+        leaves: list[Tensor],
+        gradient: Tensor,
+        fisher_product: Callable[[Tensor], Tensor],
+    ) -> tuple[Tensor, TrustRegionStep]:
+        """The spectral risk at the batch's beta and SRCPO's step, with the reference's risk gradient
+        (:func:`srcpo_risk_surrogate`); the step has no recovery margin."""
         keys = self.tensor_keys
-        params = self.actor_network_params
-        leaves = list(params.values(True, True))
         betas = self.betas(batch.get(keys.risk_beta)[0])
-        distribution, current = self._distribution(batch, params)
-        old = current.detach()
-        states = batch.select(keys.observation).copy()
-        states.set(keys.action, distribution.rsample())
-        objective = self._q(states, self.critic_network_params.detach()).mean()
         quantiles = self._cost_quantiles(states)
         risk = spectral_risk_dual(quantiles.detach(), betas, self.levels, self.slopes).mean()
         spent = batch.get(keys.discounted_episode_cost)
         discount = self.gamma ** batch.get(keys.episode_steps).to(quantiles.dtype)
         surrogate = srcpo_risk_surrogate(quantiles, spent, discount, betas, self.slopes) / (1 - self.gamma)
-        kl = _normal_kl(old, current, keys).mean()
         step = multi_target_trust_region_step(
-            _flat_grad(objective, leaves),
+            gradient,
             [_flat_grad(surrogate, leaves)],
             [risk.item() - self.constraint.threshold],
-            fisher_vector_product(kl, leaves, self.damping),
+            fisher_product,
             self.max_kl,
             cg_iterations=self.cg_iterations,
         )
-        self._take_step(batch, leaves, step, old, risk, objective)
+        return risk, step
 
     def _beta_step(self, batch: TensorDictBase) -> None:
         """One Adam step of beta's law on ``num_beta_samples`` draws at the batch's states and actions."""
