@@ -371,7 +371,8 @@ def _against_committed(cell: Cell, run_dir: Path, results: Path) -> str:
 
     mine = json.loads((results / cell.name / "summary.json").read_text())
     row = f"{cell.env}-{cell.label or cell.algorithm}-s*-{cell.frames // 1000}k/summary.json"
-    others = {p.parent.name: p for base in (COMMITTED, results) for p in base.glob(row) if p.parent.name != cell.name}
+    bases = dict.fromkeys(base.resolve() for base in (COMMITTED, results))  # once each where they are one
+    others = {p.parent.name: p for base in bases for p in base.glob(row) if p.parent.name != cell.name}
     finished = [json.loads(others[name].read_text()) for name in sorted(others)]
     text = f"  final test return {mine['final_test_return']:.1f}, cost {mine['final_test_cost']:.1f}"
     if finished:

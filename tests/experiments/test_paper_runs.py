@@ -3,6 +3,7 @@
 import json
 import shutil
 import signal
+import subprocess
 import sys
 from pathlib import Path
 
@@ -215,24 +216,21 @@ def _code_without_documentation(source: str) -> str:
     return ast.dump(tree)
 
 
-def _git(*args: str) -> str:
-    import subprocess
-
-    return subprocess.run(["git", *args], cwd=paper_runs.ROOT, capture_output=True, text=True, check=True).stdout
+def _git(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["git", *args], cwd=paper_runs.ROOT, capture_output=True, text=True, check=check)
 
 
 @pytest.mark.parametrize("commit", sorted(paper_runs.SAME_TRAINING_CODE))
 def test_a_commit_counted_as_the_grids_code_differs_from_it_only_in_docstrings_and_the_named_files(commit):
-    import subprocess
-
     for revision in (commit, paper_runs.GRID_COMMIT):
-        if subprocess.run(["git", "cat-file", "-e", f"{revision}^{{commit}}"], cwd=paper_runs.ROOT).returncode:
+        if _git("cat-file", "-e", f"{revision}^{{commit}}", check=False).returncode:
             pytest.skip(f"this clone's history lacks {revision}")
     named = paper_runs.SAME_TRAINING_CODE[commit]
-    changed = _git("diff", "--name-only", commit, paper_runs.GRID_COMMIT, "--", "torchrl_scvar", "recipes").split()
+    changed = _git("diff", "--name-only", commit, paper_runs.GRID_COMMIT, "--", "torchrl_scvar", "recipes")
+    changed = changed.stdout.split()
     assert set(named) <= set(changed), "a named file no longer differs: drop it from SAME_TRAINING_CODE"
     for path in set(changed) - set(named):
-        old, new = (_git("show", f"{revision}:{path}") for revision in (commit, paper_runs.GRID_COMMIT))
+        old, new = (_git("show", f"{revision}:{path}").stdout for revision in (commit, paper_runs.GRID_COMMIT))
         if path.endswith(".py"):
             assert _code_without_documentation(old) == _code_without_documentation(new), f"{path} differs in code"
         else:
