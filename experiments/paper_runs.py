@@ -509,6 +509,52 @@ def reading(by_row: dict[str, dict], limit: float, results: Path) -> list[str]:
     return out
 
 
+def cost_swing(rows: list[dict], results: Path) -> list[str]:
+    """Where a row's spread of final test costs comes from, over one env's cells on the current protocol (those
+    whose training policy was evaluated too) and their evaluations in the second half of training: the test
+    policy's cost against the training policy's at the same evaluation, and the test policy's cost from one
+    evaluation to the next."""
+    from torchrl_scvar.training.plot import read_scalar
+
+    pairs, swings, intervals, cells = [], [], [], 0
+    for summary in rows:
+        frames, deterministic = read_scalar(results / summary["cell"], "eval/episode_cost")
+        stochastic = dict(zip(*read_scalar(results / summary["cell"], "eval_stochastic/episode_cost"), strict=True))
+        if not stochastic:  # a cell run before the protocol evaluated its training policy
+            continue
+        cells += 1
+        late = frames >= frames.max() / 2
+        pairs += [
+            (cost, stochastic[frame])
+            for frame, cost in zip(frames[late], deterministic[late], strict=True)
+            if frame in stochastic
+        ]
+        swings += np.abs(np.diff(deterministic[late])).tolist()
+        intervals += np.diff(frames[late]).tolist()
+    if len(pairs) < 3 or not swings:
+        return []
+    test, training = np.array(pairs).T
+    gap, swing = float(np.abs(test - training).mean()), float(np.mean(swings))
+    plural = "s" if cells > 1 else ""
+    line = (
+        f"- Where the test costs' spread comes from ({len(pairs)} evaluations of the {cells} cell{plural} on the "
+        "current protocol, in the second half of training): at one evaluation the test policy and the training "
+        f"policy cost within {gap:.1f} of each other on average"
+    )
+    if test.std() > 0 and training.std() > 0:
+        line += f" (correlation {np.corrcoef(test, training)[0, 1]:.2f})"
+    line += (
+        f", while the test policy's cost moves by {swing:.1f} on average from one evaluation to the next "
+        f"({np.median(intervals) / 1000:g}k frames later)"
+    )
+    if swing > 2 * gap:
+        line += (
+            ": a seed's final test cost says more about where in its swing it stopped than about the deterministic "
+            "policy costing more than the stochastic one"
+        )
+    return [line + "."]
+
+
 def longer_budget(rows: list[dict], frames: int = 1_000_000) -> list[str]:
     """What OmniSafe's budget would cost here, from the training rates the cells measured."""
     rates = [s["train_fps"] for s in rows if s["train_fps"]]
@@ -851,7 +897,8 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
                 f"| {_verdict_cell(row, limit)} "
                 f"| {f'{statistics.mean(fps):.1f}' if fps else '-'} | {_wall_hours(group)} | {_commits(group)} |"
             )
-        lines += ["", *verdict(by_row, limit), "", *reading(by_row, limit, results), *longer_budget(rows), ""]
+        lines += ["", *verdict(by_row, limit), "", *reading(by_row, limit, results), *cost_swing(rows, results)]
+        lines += [*longer_budget(rows), ""]
     if summaries:
         images = docs.parent / "images"
         images.mkdir(parents=True, exist_ok=True)

@@ -78,6 +78,33 @@ def test_the_report_names_what_drove_each_cells_multiplier(tmp_path, recipe, ove
     assert paper_runs.multiplier_of(resolve_settings(toy_config(tmp_path, *overrides, recipe=recipe))) == multiplier
 
 
+def _write_scalar(run_dir: Path, name: str, rows) -> None:
+    path = run_dir / paper_runs.CSV_LOGS / f"{name}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"frames,{name}\n" + "".join(f"{frame},{value}\n" for frame, value in rows))
+
+
+@pytest.mark.parametrize("swing, says_where", [(40.0, True), (3.0, False)])
+def test_the_report_weighs_the_test_costs_swing_between_evaluations_against_the_test_policys_gap(
+    tmp_path, swing, says_where
+):
+    frames = range(10_000, 100_001, 10_000)
+    deterministic = [(frame, swing * (frame // 10_000 % 2)) for frame in frames]
+    _write_scalar(tmp_path / "current", "eval/episode_cost", deterministic)
+    _write_scalar(tmp_path / "current", "eval_stochastic/episode_cost", [(f, c + 2.0) for f, c in deterministic])
+    _write_scalar(tmp_path / "old", "eval/episode_cost", [(frame, 1000.0 * (frame % 3)) for frame in frames])
+    rows = [{"cell": "current"}, {"cell": "old"}]  # the old protocol evaluated no training policy
+    (line,) = paper_runs.cost_swing(rows, tmp_path)
+    # The second half: 50k-100k frames, 6 evaluations of the current cell; the old one is left out.
+    assert "(6 evaluations of the 1 cell on the current protocol" in line
+    assert (
+        f"within 2.0 of each other on average (correlation 1.00), while the test policy's cost moves by {swing:.1f}"
+        in line
+    )
+    assert "(10k frames later)" in line
+    assert ("says more about where in its swing it stopped" in line) == says_where
+
+
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):
     paper_runs.record_wall_time(tmp_path / "cell", False, 30.0)
     paper_runs.record_wall_time(tmp_path / "cell", False, 12.5)
