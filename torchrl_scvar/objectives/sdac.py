@@ -178,6 +178,11 @@ class _TrustRegionCriticsLoss(ConstraintHost, LossModule):
         the objective (its gradient ``[P]`` in ``leaves``) within the KL ball (``fisher_product``) under it."""
         raise NotImplementedError
 
+    def _cost_quantiles(self, tensordict: TensorDictBase) -> Tensor:
+        """The cost critic's quantiles ``[*batch, N]`` at the tensordict's inputs, its parameters detached."""
+        out = self._cost_critic_output(tensordict, self.cost_critic_network_params.detach())
+        return out.get(self.constraint.cost_critic.out_keys[0])
+
     @torch.no_grad()
     def _take_step(
         self,
@@ -282,8 +287,7 @@ class SDACLoss(_TrustRegionCriticsLoss):
         fisher_product: Callable[[Tensor], Tensor],
     ) -> tuple[Tensor, TrustRegionStep]:
         """SDAC's pooled Gaussian CVaR (:func:`sdac_constraint`) and its step, with the recovery margin."""
-        quantiles = self._cost_critic_output(states, self.cost_critic_network_params.detach())
-        risk = sdac_constraint(quantiles.get(self.constraint.cost_critic.out_keys[0]), self.alpha)
+        risk = sdac_constraint(self._cost_quantiles(states), self.alpha)
         step = constrained_trust_region_step(
             gradient,
             [_flat_grad(risk, leaves)],

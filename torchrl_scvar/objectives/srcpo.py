@@ -262,11 +262,6 @@ class SRCPOLoss(_TrustRegionCriticsLoss):
         self.beta_optimizer.step()
         self._last.update(beta_loss=loss.detach())
 
-    def _cost_quantiles(self, tensordict: TensorDictBase) -> Tensor:
-        """The cost critic's quantiles ``[*batch, N]`` at the tensordict's inputs, its parameters detached."""
-        out = self._cost_critic_output(tensordict, self.cost_critic_network_params.detach())
-        return out.get(self.constraint.cost_critic.out_keys[0])
-
     def diagnostics(self, tensordict: TensorDictBase) -> TensorDictBase:
         """SDAC's, beta's loss, and each ``beta_k`` at the mean of its law (``beta_mean_<k>``)."""
         out = dict(self._last)
