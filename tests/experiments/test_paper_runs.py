@@ -105,6 +105,16 @@ def test_the_report_weighs_the_test_costs_swing_between_evaluations_against_the_
     assert ("says more about where in its swing it stopped" in line) == says_where
 
 
+def test_the_readmes_table_carries_each_envs_swing_reading_so_its_prose_never_copies_the_numbers():
+    row = {"multiplier": "critic", "group": [{}] * 5, "protocol": "current"}
+    row["estimates"] = {"test_return": (500.0, 400.0, 600.0), "test_cost": (10.0, 5.0, 30.0)}
+    swing = "- Where the test costs' spread comes from (the reading)."
+    lines = paper_runs.readme_table({"HopperVelocity": ({"sac_lag": row}, 25.0)}, {"HopperVelocity": [swing]})
+    assert "| sac_lag | critic | 5 | current | 500.0 [400.0, 600.0] | 10.0 [5.0, 30.0] | - | no |" in lines
+    verdict = "Within D by the rule (the upper end of the test-cost interval at most D = 25): no row."
+    assert lines[-3:] == [verdict, "", swing]
+
+
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):
     paper_runs.record_wall_time(tmp_path / "cell", False, 30.0)
     paper_runs.record_wall_time(tmp_path / "cell", False, 12.5)
