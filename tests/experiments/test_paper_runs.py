@@ -44,6 +44,8 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     for env, seeds in (("HopperVelocity", 5), ("AntVelocity", 3), ("SafetyCarCircle1", 3)):
         cells = [cell for cell in paper_runs.GRID.cells if cell.env == env]
         assert sorted({cell.label for cell in cells}) == sorted(rows) and len(cells) == seeds * len(rows)
+    # Each env's results stand beside what the paper claims for it and a published number at another budget.
+    assert {cell.env for cell in paper_runs.GRID.cells} <= paper_runs.PAPER_CLAIMS.keys() & paper_runs.ANCHORS.keys()
     # The docstring's worktree command checks out the grid's commit, and the README names it.
     assert f"--detach ../grid {paper_runs.GRID_COMMIT} " in paper_runs.__doc__
     readme = " ".join((paper_runs.ROOT / "README.md").read_text().split())
