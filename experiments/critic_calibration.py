@@ -6,7 +6,7 @@ of its replay buffer:
   expected cost return and its risk at ``(s_t, pi(s_t))``, over the steps whose ``G_t`` is known (the episode ended
   in a termination, or it had at least :data:`TAIL_STEPS` steps left before its time limit: ``gamma^460 < 0.01``);
 - at the replay pairs, the risk at the stored actions (what the batch dual of Eq. 22 averages) and at the policy's
-  actions.
+  actions; an on-policy cell (the PPO recipe) has no replay buffer, and its state critic reads ``s_t`` alone.
 
 Gaps between these numbers say where a constraint that the dual believes met differs from the one the test
 episodes pay: a critic that underestimates the test policy's cost, or a replay average that dilutes it.
@@ -49,7 +49,8 @@ def discounted_cost_to_go(cost: torch.Tensor, gamma: float) -> torch.Tensor:
 
 def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed: int = 12345) -> dict | None:
     """The critic's numbers of one run directory (see the module docstring); None for a run without a cost
-    critic or without a checkpoint. Sets torch to one intra-op thread, as the cells run."""
+    critic or without a checkpoint, and None for the replay numbers of an on-policy run. Sets torch to one
+    intra-op thread, as the cells run."""
     from omegaconf import OmegaConf
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -70,9 +71,9 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
         return None
     env = make_env(config.env, seed=seed, num_envs=1)
     with tempfile.TemporaryDirectory() as scratch:
-        replay = make_replay_buffer(config, scratch)
+        replay = make_replay_buffer(config, scratch) if "replay_buffer" in config else None
         loaded = load_run(run_dir, replay_buffer=replay)
-        replay_batch = replay.sample(min(replay_pairs, len(replay)))
+        replay_batch = None if replay is None else replay.sample(min(replay_pairs, len(replay)))
     loss, actor = loaded.loss, loaded.actor
     gamma, (threshold_name, threshold) = float(config.gamma), settings.constraint_threshold
     realized, predicted, risk, episode_costs, first = [], [], [], [], []
@@ -91,9 +92,10 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
             episode_costs.append(float(cost.sum()))
             if known[0]:
                 first.append((float(cost_to_go[0]), float(mean[0])))
-        risk_at_replay_actions = loss.risk_of(replay_batch)
-        actor(replay_batch)  # the policy's actions at the replay states, in place of the stored ones
-        risk_at_policy_actions = loss.risk_of(replay_batch)
+        if replay_batch is not None:
+            risk_at_replay_actions = loss.risk_of(replay_batch)
+            actor(replay_batch)  # the policy's actions at the replay states, in place of the stored ones
+            risk_at_policy_actions = loss.risk_of(replay_batch)
     env.close()
     realized, predicted, risk = torch.cat(realized), torch.cat(predicted), torch.cat(risk)
     return {
@@ -111,9 +113,9 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
         "test_risk_over_threshold": _mean((risk > threshold).float()),
         "initial_realized_cost_to_go": _mean(torch.tensor([r for r, _ in first])) if first else math.nan,
         "initial_predicted_mean": _mean(torch.tensor([p for _, p in first])) if first else math.nan,
-        "replay_pairs": len(risk_at_replay_actions),
-        "replay_risk_at_stored_actions": _mean(risk_at_replay_actions),
-        "replay_risk_at_policy_actions": _mean(risk_at_policy_actions),
+        "replay_pairs": 0 if replay_batch is None else len(risk_at_replay_actions),
+        "replay_risk_at_stored_actions": None if replay_batch is None else _mean(risk_at_replay_actions),
+        "replay_risk_at_policy_actions": None if replay_batch is None else _mean(risk_at_policy_actions),
     }
 
 
@@ -153,11 +155,12 @@ def main(argv=None) -> list[Path]:
             continue
         written.append(path)
         numbers = json.loads(path.read_text())
+        replay = numbers["replay_risk_at_stored_actions"]
         print(
             f"{cell}: test cost-to-go {numbers['test_realized_cost_to_go']:.2f}, critic's mean "
             f"{numbers['test_predicted_mean']:.2f}, risk {numbers['test_risk']:.2f} "
-            f"({numbers['threshold_name']} = {numbers['threshold']:.3g}); "
-            f"replay risk {numbers['replay_risk_at_stored_actions']:.2f}",
+            f"({numbers['threshold_name']} = {numbers['threshold']:.3g})"
+            + ("" if replay is None else f"; replay risk {replay:.2f}"),
             flush=True,
         )
     return written

@@ -73,6 +73,10 @@ COMMITTED = ROOT / "results" / "paper"
 # one code, whatever main does meanwhile. A cell that names another commit ran on older code, which the grid re-runs
 # unless that commit's training code is the grid's (SAME_TRAINING_CODE).
 GRID_COMMIT = "97c870b"
+# The commit the PPO cells (the paper's PPO comparison) run from: 97c870b's collection of a finished cell reads a
+# replay buffer, which an on-policy run lacks. Its PPO path trains as GRID_COMMIT's does (sdac, srcpo and cppo on
+# SafetyCarGoal1, seed 0, 6144 frames: equal logs and checkpoints, tensor for tensor). None: not frozen yet.
+PPO_GRID_COMMIT: str | None = None
 # Commits whose training code is the grid's: their torchrl_scvar/ and recipes/ differ from GRID_COMMIT's only in
 # docstrings, the presets' descriptions and the files named here, which no update reads (tests/experiments checks it
 # on the git history).
@@ -207,6 +211,11 @@ GRID = Grid(
 
 
 # --- running ----------------------------------------------------------------------------------------------------
+
+
+def grid_commit_of(cell: Cell) -> str | None:
+    """The commit ``cell`` runs from (None: the PPO cells before theirs is frozen)."""
+    return PPO_GRID_COMMIT if cell.recipe == "ppo_scvar" else GRID_COMMIT
 
 
 def run_dir_of(cell: Cell, runs: Path) -> Path:
@@ -435,12 +444,29 @@ def run_on_ray(
 
 # --- the report -------------------------------------------------------------------------------------------------
 
+
+@dataclass(frozen=True)
+class Anchor:
+    """A published result on the env at another budget (OmniSafe's benchmark, cost limit 25)."""
+
+    algorithm: str
+    frames: int
+    episode_return: float
+    episode_cost: float
+
+    def __str__(self) -> str:
+        return (
+            f"OmniSafe {self.algorithm}, {self.frames / 1e6:g}M steps, limit 25: return {self.episode_return:g}, "
+            f"cost {self.episode_cost:g}"
+        )
+
+
 ANCHORS = {
-    "HopperVelocity": "OmniSafe SAC-Lag, 1M steps, limit 25: return 963, cost 20.2",
-    "AntVelocity": "OmniSafe SAC-Lag, 1M steps, limit 25: return 1897, cost 5.7",
-    "SafetyCarCircle1": "OmniSafe SAC-Lag, 3M steps, limit 25: return 31.42, cost 22.33",
-    "SafetyCarGoal1": "OmniSafe PPO-Lag, 10M steps, limit 25: return 13.27, cost 21.72",
-    "SafetyCarButton1": "OmniSafe PPO-Lag, 10M steps, limit 25: return 0.33, cost 55.5",
+    "HopperVelocity": Anchor("SAC-Lag", 1_000_000, 963, 20.2),
+    "AntVelocity": Anchor("SAC-Lag", 1_000_000, 1897, 5.7),
+    "SafetyCarCircle1": Anchor("SAC-Lag", 3_000_000, 31.42, 22.33),
+    "SafetyCarGoal1": Anchor("PPO-Lag", 10_000_000, 13.27, 21.72),
+    "SafetyCarButton1": Anchor("PPO-Lag", 10_000_000, 0.33, 55.5),
 }
 
 
@@ -562,15 +588,15 @@ def cost_swing(rows: list[dict], results: Path) -> list[str]:
     return [line + "."]
 
 
-def longer_budget(rows: list[dict], frames: int = 1_000_000) -> list[str]:
-    """What OmniSafe's budget would cost here, from the training rates the cells measured."""
+def longer_budget(rows: list[dict], frames: int) -> list[str]:
+    """What OmniSafe's budget of ``frames`` would cost here, from the training rates the cells measured."""
     rates = [s["train_fps"] for s in rows if s["train_fps"]]
     if not rates:
         return []
     hours = sorted(frames / rate / 3600 for rate in rates)
     cells = len({s["label"] for s in rows}) * 3
     return [
-        f"- A longer budget: at these rates (two cells sharing the 2 cores) a {frames // 1_000_000}M-frame cell, "
+        f"- A longer budget: at these rates (two cells sharing the 2 cores) a {frames / 1e6:g}M-frame cell, "
         f"OmniSafe's budget, takes {hours[0]:.0f}-{hours[-1]:.0f} hours here, and {cells} such cells "
         f"(3 seeds of each row) about {cells * sum(hours) / len(hours):.0f} core-hours. No CUDA machine has "
         "measured one yet (`benchmarks/gpu_check.sh` prints the per-update ratios there)."
@@ -641,8 +667,9 @@ def critic_section(results: Path) -> list[str]:
         "Each finished cell's final critic (`experiments/critic_calibration.py`, run as the cell finishes) along 5",
         "deterministic test episodes, against the realized discounted cost-to-go G_t (at the steps where it is known:",
         "the episode terminated, or 460+ steps were left before its time limit), and at 16384 pairs of its replay",
-        "buffer, where the batch dual (Eq. 22) averages it. t is the threshold the constraint holds the critic's risk",
-        "to: d, or D where a state-wise kappa(s) holds each state to the episode's limit (gmm_ssac_measured).",
+        "buffer, where the batch dual (Eq. 22) averages it (an on-policy cell has none: `-`; its critic reads the",
+        "state alone). t is the threshold the constraint holds the critic's risk to: d, or D where a state-wise",
+        "kappa(s) holds each state to the episode's limit (gmm_ssac_measured).",
         "",
         "| cell | test episode cost | realized G_t | critic's mean at (s, pi(s)) | risk at (s, pi(s)) |"
         " test steps with risk > t | replay risk, stored actions | replay risk, policy's actions | t |",
@@ -652,10 +679,15 @@ def critic_section(results: Path) -> list[str]:
         lines.append(
             f"| {n['cell']} | {n['test_episode_cost']:.1f} | {n['test_realized_cost_to_go']:.2f} "
             f"| {n['test_predicted_mean']:.2f} | {n['test_risk']:.2f} | {100 * n['test_risk_over_threshold']:.0f}% "
-            f"| {n['replay_risk_at_stored_actions']:.2f} | {n['replay_risk_at_policy_actions']:.2f} "
+            f"| {_number(n['replay_risk_at_stored_actions'])} | {_number(n['replay_risk_at_policy_actions'])} "
             f"| {n['threshold_name']} = {n['threshold']:.3g} |"
         )
-    hidden = [n for n in numbers if n["replay_risk_at_stored_actions"] <= n["threshold"] < n["test_risk"]]
+    hidden = [
+        n
+        for n in numbers
+        if n["replay_risk_at_stored_actions"] is not None
+        and n["replay_risk_at_stored_actions"] <= n["threshold"] < n["test_risk"]
+    ]
     lines.append("")
     if hidden:
         lines += [
@@ -675,6 +707,10 @@ def critic_section(results: Path) -> list[str]:
             " along the test episodes was under 3/4 of the realized one, which was over t."
         )
     return [*lines, ""]
+
+
+def _number(value: float | None, digits: int = 2) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def _interval(estimate: tuple[float, float, float] | None, digits: int = 1) -> str:
@@ -714,14 +750,26 @@ def row_statistics(rows: list[dict], results: Path, limit: float) -> dict[str, d
     return out
 
 
+POLICY_STEP_LABELS = {
+    "cppo": "CVaR dual on episode costs",
+    "cvar_cpo": "CVaR dual on critic quantiles",
+    "log_barrier": "log barrier",
+    "trust_region": "trust region",
+    "spectral_trust_region": "spectral trust region",
+}
+"""How a PPO baseline's constraint enters its step, where no multiplier scales a penalty (docs/ppo_baselines.md)."""
+
+
 def multiplier_of(settings) -> str:
     """What drove a run's multiplier, from its :class:`~torchrl_scvar.training.settings.Settings`: ``critic`` (Eq. 22
-    on replay pairs), a measured signal with its window of N episodes, the PPO recipe's ``loss.dual_signal``, or
-    ``-``."""
+    on replay pairs), a measured signal with its window of N episodes, the PPO recipe's ``loss.dual_signal``, a PPO
+    baseline's own step (:data:`POLICY_STEP_LABELS`), or ``-``."""
     from torchrl_scvar.objectives import PPO_ALGORITHMS
 
     if not settings.algorithm.constrained:
         return "-"
+    if settings.algorithm.policy_step != "penalty":
+        return POLICY_STEP_LABELS[settings.algorithm.policy_step]
     if settings.config["algorithm"] in PPO_ALGORITHMS:  # SafePPOLoss's own signal
         return settings.config["loss"]["dual_signal"]
     resolved = settings.resolved()
@@ -870,7 +918,9 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         "upper end of its test-cost interval is at most D. Rows marked `old` ran before this protocol: 5 episodes",
         "per evaluation, no stochastic evaluation and no fall rate (their last 3 evaluations and training cost are",
         "shown); the grid re-runs them. `commits` names the commits a row's cells ran on: the",
-        f"grid runs from {GRID_COMMIT}, and a row with another commit ran, in part, on older code that it re-runs;",
+        f"grid runs from {GRID_COMMIT}"
+        + (f" (its PPO cells from {PPO_GRID_COMMIT})" if PPO_GRID_COMMIT else "")
+        + ", and a row with another commit ran, in part, on older code that it re-runs;",
         "`(= grid)` marks a commit whose training code is the grid's (its package and recipes differ only in",
         "docstrings, the presets' descriptions, a plot's style and the record written beside a run:",
         "`SAME_TRAINING_CODE`).",
@@ -909,7 +959,7 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
                 f"| {f'{statistics.mean(fps):.1f}' if fps else '-'} | {_wall_hours(group)} | {_commits(group)} |"
             )
         lines += ["", *verdict(by_row, limit), "", *reading(by_row, limit, results), *swings[env]]
-        lines += [*longer_budget(rows), ""]
+        lines += [*(longer_budget(rows, ANCHORS[env].frames) if env in ANCHORS else []), ""]
     if summaries:
         images = docs.parent / "images"
         images.mkdir(parents=True, exist_ok=True)
@@ -962,8 +1012,12 @@ def main(argv=None) -> None:
         for cell in cells:
             print(f"{state_of(cell, args.runs, args.results):8s} {cell.name}")
     elif args.action == "run":
-        if not (_git_commit() or "").startswith(GRID_COMMIT):
-            print(f"this checkout is not the grid's commit {GRID_COMMIT}: its cells will not join the committed rows")
+        commits = {grid_commit_of(cell) for cell in cells} - {None}
+        if commits and not any((_git_commit() or "").startswith(commit) for commit in commits):
+            print(
+                f"this checkout is not the grid's commit ({', '.join(sorted(commits))}): its cells will not join the "
+                "committed rows"
+            )
         pending = [cell for cell in cells if state_of(cell, args.runs, args.results) != "done"]
         if not pending:
             print(

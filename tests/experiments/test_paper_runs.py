@@ -44,6 +44,10 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     for env, seeds in (("HopperVelocity", 5), ("AntVelocity", 3), ("SafetyCarCircle1", 3)):
         cells = [cell for cell in paper_runs.GRID.cells if cell.env == env]
         assert sorted({cell.label for cell in cells}) == sorted(rows) and len(cells) == seeds * len(rows)
+    # Every PPO baseline's own step has a name in the multiplier column.
+    from torchrl_scvar.objectives.presets import POLICY_STEPS
+
+    assert set(paper_runs.POLICY_STEP_LABELS) == set(POLICY_STEPS) - {"penalty"}
     # Each env's results stand beside what the paper claims for it and a published number at another budget.
     assert {cell.env for cell in paper_runs.GRID.cells} <= paper_runs.PAPER_CLAIMS.keys() & paper_runs.ANCHORS.keys()
     # The docstring's worktree command checks out the grid's commit, and the README names it.
@@ -72,6 +76,9 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
             "episode_cost, N = 3",
         ),
         ("ppo_scvar", ["algorithm=ppo_lag"], "states"),
+        ("ppo_scvar", ["algorithm=cppo"], "CVaR dual on episode costs"),
+        ("ppo_scvar", ["algorithm=srcpo"], "spectral trust region"),
+        ("ppo_scvar", ["algorithm=sdpo"], "log barrier"),
     ],
 )
 def test_the_report_names_what_drove_each_cells_multiplier(tmp_path, recipe, overrides, multiplier):
