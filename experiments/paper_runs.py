@@ -16,6 +16,9 @@ worktree, the virtual environment and the run and result directories main's):
     PYTHONPATH=$PWD "$main/.venv/bin/python" -m experiments.paper_runs run --parallel 2 --stop-after 150 \
         --runs "$main/runs/paper" --results "$main/results/paper"
 
+The PPO cells (``--cells 'SafetyCarGoal1-*' 'SafetyCarButton1-*'``) run the same way from their own frozen commit,
+:data:`PPO_GRID_COMMIT` (``git worktree add --detach ../grid-ppo a3bddce``).
+
 A cell whose result is committed counts as done; one that ran on another commit is re-run by first moving its result
 to ``results/superseded/<cell>-<commit>`` (with a line in that folder's README), unless that commit's training code is
 the grid's (:data:`SAME_TRAINING_CODE`).
@@ -76,7 +79,7 @@ GRID_COMMIT = "97c870b"
 # The commit the PPO cells (the paper's PPO comparison) run from: 97c870b's collection of a finished cell reads a
 # replay buffer, which an on-policy run lacks. Its PPO path trains as GRID_COMMIT's does (sdac, srcpo and cppo on
 # SafetyCarGoal1, seed 0, 6144 frames: equal logs and checkpoints, tensor for tensor). None: not frozen yet.
-PPO_GRID_COMMIT: str | None = None
+PPO_GRID_COMMIT: str | None = "a3bddce"
 # Commits whose training code is the grid's: their torchrl_scvar/ and recipes/ differ from GRID_COMMIT's only in
 # docstrings, the presets' descriptions and the files named here, which no update reads (tests/experiments checks it
 # on the git history).

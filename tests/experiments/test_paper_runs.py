@@ -52,6 +52,7 @@ def test_cells_are_named_and_invoked_from_their_settings(tmp_path):
     assert {cell.env for cell in paper_runs.GRID.cells} <= paper_runs.PAPER_CLAIMS.keys() & paper_runs.ANCHORS.keys()
     # The docstring's worktree command checks out the grid's commit, and the README names it.
     assert f"--detach ../grid {paper_runs.GRID_COMMIT} " in paper_runs.__doc__
+    assert f"--detach ../grid-ppo {paper_runs.PPO_GRID_COMMIT}``" in paper_runs.__doc__
     readme = " ".join((paper_runs.ROOT / "README.md").read_text().split())
     assert f"runs seven rows from one frozen commit, {paper_runs.GRID_COMMIT}:" in readme
     # The grid's labels are the figures' labels (one helper names both).
