@@ -78,8 +78,8 @@ COMMITTED = ROOT / "results" / "paper"
 GRID_COMMIT = "97c870b"
 # The commit the PPO cells (the paper's PPO comparison) run from: 97c870b's collection of a finished cell reads a
 # replay buffer, which an on-policy run lacks. Its PPO path trains as GRID_COMMIT's does (sdac, srcpo and cppo on
-# SafetyCarGoal1, seed 0, 6144 frames: equal logs and checkpoints, tensor for tensor). None: not frozen yet.
-PPO_GRID_COMMIT: str | None = "a3bddce"
+# SafetyCarGoal1, seed 0, 6144 frames: equal logs and checkpoints, tensor for tensor).
+PPO_GRID_COMMIT = "a3bddce"
 # Commits whose training code is the grid's: their torchrl_scvar/ and recipes/ differ from GRID_COMMIT's only in
 # docstrings, the presets' descriptions and the files named here, which no update reads (tests/experiments checks it
 # on the git history).
@@ -216,8 +216,8 @@ GRID = Grid(
 # --- running ----------------------------------------------------------------------------------------------------
 
 
-def grid_commit_of(cell: Cell) -> str | None:
-    """The commit ``cell`` runs from (None: the PPO cells before theirs is frozen)."""
+def grid_commit_of(cell: Cell) -> str:
+    """The commit ``cell`` runs from."""
     return PPO_GRID_COMMIT if cell.recipe == "ppo_scvar" else GRID_COMMIT
 
 
@@ -921,9 +921,8 @@ def report(results: Path, docs: Path, readme: Path | None = None) -> Path:
         "upper end of its test-cost interval is at most D. Rows marked `old` ran before this protocol: 5 episodes",
         "per evaluation, no stochastic evaluation and no fall rate (their last 3 evaluations and training cost are",
         "shown); the grid re-runs them. `commits` names the commits a row's cells ran on: the",
-        f"grid runs from {GRID_COMMIT}"
-        + (f" (its PPO cells from {PPO_GRID_COMMIT})" if PPO_GRID_COMMIT else "")
-        + ", and a row with another commit ran, in part, on older code that it re-runs;",
+        f"grid runs from {GRID_COMMIT} (its PPO cells from {PPO_GRID_COMMIT}), and a row with another commit ran, in",
+        "part, on older code that it re-runs;",
         "`(= grid)` marks a commit whose training code is the grid's (its package and recipes differ only in",
         "docstrings, the presets' descriptions, a plot's style and the record written beside a run:",
         "`SAME_TRAINING_CODE`).",
@@ -1015,7 +1014,7 @@ def main(argv=None) -> None:
         for cell in cells:
             print(f"{state_of(cell, args.runs, args.results):8s} {cell.name}")
     elif args.action == "run":
-        commits = {grid_commit_of(cell) for cell in cells} - {None}
+        commits = {grid_commit_of(cell) for cell in cells}
         if commits and not any((_git_commit() or "").startswith(commit) for commit in commits):
             print(
                 f"this checkout is not the grid's commit ({', '.join(sorted(commits))}): its cells will not join the "
