@@ -92,10 +92,19 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
             episode_costs.append(float(cost.sum()))
             if known[0]:
                 first.append((float(cost_to_go[0]), float(mean[0])))
+        replay_numbers = {
+            "replay_pairs": 0,
+            "replay_risk_at_stored_actions": None,
+            "replay_risk_at_policy_actions": None,
+        }
         if replay_batch is not None:
-            risk_at_replay_actions = loss.risk_of(replay_batch)
+            risk_at_stored_actions = loss.risk_of(replay_batch)
             actor(replay_batch)  # the policy's actions at the replay states, in place of the stored ones
-            risk_at_policy_actions = loss.risk_of(replay_batch)
+            replay_numbers = {
+                "replay_pairs": len(risk_at_stored_actions),
+                "replay_risk_at_stored_actions": _mean(risk_at_stored_actions),
+                "replay_risk_at_policy_actions": _mean(loss.risk_of(replay_batch)),
+            }
     env.close()
     realized, predicted, risk = torch.cat(realized), torch.cat(predicted), torch.cat(risk)
     return {
@@ -113,9 +122,7 @@ def calibrate(run_dir: Path, episodes: int = 5, replay_pairs: int = 16384, seed:
         "test_risk_over_threshold": _mean((risk > threshold).float()),
         "initial_realized_cost_to_go": _mean(torch.tensor([r for r, _ in first])) if first else math.nan,
         "initial_predicted_mean": _mean(torch.tensor([p for _, p in first])) if first else math.nan,
-        "replay_pairs": 0 if replay_batch is None else len(risk_at_replay_actions),
-        "replay_risk_at_stored_actions": None if replay_batch is None else _mean(risk_at_replay_actions),
-        "replay_risk_at_policy_actions": None if replay_batch is None else _mean(risk_at_policy_actions),
+        **replay_numbers,
     }
 
 
