@@ -336,7 +336,15 @@ def end_cell(cell: Cell, runs: Path, results: Path, seconds: float, fresh: bool,
     """Log the process's wall time, collect the cell's results if it is complete, and say so."""
     record_wall_time(run_dir_of(cell, runs), fresh, seconds)
     out = collect_results(cell, run_dir_of(cell, runs), results)
-    print(f"{'finished' if out else 'stopped'} {cell.name} (exit {returncode})", flush=True)
+    if out is None:
+        print(f"stopped {cell.name} (exit {returncode})", flush=True)
+    elif returncode == 0:
+        print(f"finished {cell.name}", flush=True)
+    else:  # stopped or failed after its last evaluation: nothing of the cell is missing
+        print(
+            f"finished {cell.name} (complete: its process ended with exit {returncode} after the last evaluation)",
+            flush=True,
+        )
     return out
 
 

@@ -224,6 +224,16 @@ def test_a_stop_sends_one_sigterm_so_the_cell_reaches_its_safe_point(tmp_path, m
     assert f"stopped {cell.name} (exit 1)" in capsys.readouterr().out
 
 
+def test_a_complete_cell_whose_process_ended_after_its_last_evaluation_reads_as_finished(tmp_path, monkeypatch, capsys):
+    cell = toy_grid().cells[0]
+    monkeypatch.setattr(paper_runs, "collect_results", lambda cell, run_dir, results: results / cell.name)
+    for returncode in (0, -15):
+        paper_runs.end_cell(cell, tmp_path / "runs", tmp_path / "results", 1.0, True, returncode)
+    clean, stopped = capsys.readouterr().out.splitlines()
+    assert clean == f"finished {cell.name}"
+    assert stopped.startswith(f"finished {cell.name} (complete:") and "exit -15" in stopped
+
+
 def test_a_sigterm_to_the_runner_stops_its_cells_at_their_safe_point_and_logs_their_wall_time(
     tmp_path, monkeypatch, capsys
 ):
