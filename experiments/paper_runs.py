@@ -337,14 +337,12 @@ def end_cell(cell: Cell, runs: Path, results: Path, seconds: float, fresh: bool,
     record_wall_time(run_dir_of(cell, runs), fresh, seconds)
     out = collect_results(cell, run_dir_of(cell, runs), results)
     if out is None:
-        print(f"stopped {cell.name} (exit {returncode})", flush=True)
+        message = f"stopped {cell.name} (exit {returncode})"
     elif returncode == 0:
-        print(f"finished {cell.name}", flush=True)
+        message = f"finished {cell.name}"
     else:  # stopped or failed after its last evaluation: nothing of the cell is missing
-        print(
-            f"finished {cell.name} (complete: its process ended with exit {returncode} after the last evaluation)",
-            flush=True,
-        )
+        message = f"finished {cell.name} (complete: its process ended with exit {returncode} after the last evaluation)"
+    print(message, flush=True)
     return out
 
 
