@@ -7,7 +7,7 @@ cost_limit: null
 horizon: null
 threshold: null
 run_dir: /work/main/runs/paper/HopperVelocity-sac_pid-s2-100k
-resume: /work/main/runs/paper/HopperVelocity-sac_pid-s2-100k
+resume: null
 progress_bar: false
 threads: 1
 compile:
@@ -38,11 +38,13 @@ loss:
   dual_cap: 100.0
   dual_warmup: 128
   dual_signal: null
-  dual_window: 10
+  dual_window: null
   dual_warmup_frames: 0
   normalize_actor: null
   nonnegative_target: null
   actor_risk: null
+  measured_actor_risk: null
+  statewise_threshold: null
 collector:
   kind: single
   num_workers: 2
