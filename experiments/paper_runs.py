@@ -334,8 +334,9 @@ def start_cell(cell: Cell, runs: Path) -> tuple[subprocess.Popen, bool]:
 
 def end_cell(cell: Cell, runs: Path, results: Path, seconds: float, fresh: bool, returncode: int) -> Path | None:
     """Log the process's wall time, collect the cell's results if it is complete, and say so."""
-    record_wall_time(run_dir_of(cell, runs), fresh, seconds)
-    out = collect_results(cell, run_dir_of(cell, runs), results)
+    run_dir = run_dir_of(cell, runs)
+    record_wall_time(run_dir, fresh, seconds)
+    out = collect_results(cell, run_dir, results)
     if out is None:
         message = f"stopped {cell.name} (exit {returncode})"
     elif returncode == 0:
