@@ -14,7 +14,7 @@ compile:
   compile: false
   mode: null
   cudagraphs: false
-  bellman_em: true
+  bellman_em: null
 network:
   hidden_size: 256
   hidden_layers: 2
@@ -33,9 +33,18 @@ loss:
   augmented_scale: null
   nonnegative_coefficient: null
   entropy_init: 1.0
+  target_entropy: null
   dual: null
   dual_cap: 100.0
   dual_warmup: 128
+  dual_signal: null
+  dual_window: null
+  dual_warmup_frames: 0
+  normalize_actor: null
+  nonnegative_target: null
+  actor_risk: null
+  measured_actor_risk: null
+  statewise_threshold: null
 collector:
   kind: single
   num_workers: 2
@@ -49,7 +58,7 @@ collector:
   init_random_frames: 5000
 eval:
   interval_frames: 10000
-  episodes: 5
+  episodes: 10
 checkpoint:
   interval_frames: 20000
   keep: 2
