@@ -38,11 +38,13 @@ loss:
   dual_cap: 100.0
   dual_warmup: 128
   dual_signal: episode_cost
-  dual_window: 10
+  dual_window: null
   dual_warmup_frames: 0
   normalize_actor: null
   nonnegative_target: null
   actor_risk: null
+  measured_actor_risk: null
+  statewise_threshold: null
 collector:
   kind: single
   num_workers: 2
