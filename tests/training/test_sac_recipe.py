@@ -301,9 +301,17 @@ def test_wandb_logs_offline_by_default(tmp_path):
     run_dir = tmp_path / "run"
     run(toy_config(run_dir, "algorithm=sac", "logger.backend=wandb"))
     (record,) = (run_dir / "logs").rglob("offline-run-*/run-*.wandb")
-    records = _wandb_record_bytes(record)
+    names = (b"eval/episode_cost", b"train/updates", b"loss/loss_actor")
+    # wandb-core writes the run file from its own process, which can lag ``finish()`` on a loaded machine (once in CI
+    # the file held only its 7-byte header when read): wait for it a while rather than read it once.
+    deadline = time.monotonic() + 60
+    while True:
+        records = _wandb_record_bytes(record)
+        missing = [name for name in names if name not in records]
+        if not missing or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
     # The run file (wandb's protobuf records) holds every logged scalar by name.
-    missing = [name for name in (b"eval/episode_cost", b"train/updates", b"loss/loss_actor") if name not in records]
     assert not missing, f"{missing} not in {record} ({len(records)} bytes of records)"
     # The resolved values reach wandb's config, so runs can be filtered by algorithm or threshold there.
     assert b"threshold" in records and b"cost_limit" in records
