@@ -604,10 +604,11 @@ def longer_budget(rows: list[dict], frames: int) -> list[str]:
     if not rates:
         return []
     hours = sorted(frames / rate / 3600 for rate in rates)
+    span = f"{hours[0]:.0f}" if round(hours[0]) == round(hours[-1]) else f"{hours[0]:.0f}-{hours[-1]:.0f}"
     cells = len({s["label"] for s in rows}) * 3
     return [
         f"- A longer budget: at these rates (two cells sharing the 2 cores) a {frames / 1e6:g}M-frame cell, "
-        f"OmniSafe's budget, takes {hours[0]:.0f}-{hours[-1]:.0f} hours here, and {cells} such cells "
+        f"OmniSafe's budget, takes {span} hours here, and {cells} such cells "
         f"(3 seeds of each row) about {cells * sum(hours) / len(hours):.0f} core-hours. No CUDA machine has "
         "measured one yet (`benchmarks/gpu_check.sh` prints the per-update ratios there)."
     ]

@@ -125,6 +125,16 @@ def test_the_readmes_table_carries_each_envs_swing_reading_so_its_prose_never_co
     assert lines[-3:] == [verdict, "", swing]
 
 
+def test_the_longer_budget_gives_a_span_of_hours_only_when_the_cells_rates_differ():
+    def hours_of(rates):
+        (line,) = paper_runs.longer_budget([{"train_fps": r, "label": "sac_lag"} for r in rates], 1_000_000)
+        return line.split("takes ")[1].split(" hours")[0]
+
+    assert hours_of([27.0]) == "10"
+    assert hours_of([27.0, 27.5]) == "10"
+    assert hours_of([27.0, 12.0]) == "10-23"
+
+
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):
     paper_runs.record_wall_time(tmp_path / "cell", False, 30.0)
     paper_runs.record_wall_time(tmp_path / "cell", False, 12.5)
