@@ -604,7 +604,8 @@ def longer_budget(rows: list[dict], frames: int) -> list[str]:
     if not rates:
         return []
     hours = sorted(frames / rate / 3600 for rate in rates)
-    span = f"{hours[0]:.0f}" if round(hours[0]) == round(hours[-1]) else f"{hours[0]:.0f}-{hours[-1]:.0f}"
+    fewest, most = round(hours[0]), round(hours[-1])
+    span = f"{fewest}" if fewest == most else f"{fewest}-{most}"
     cells = len({s["label"] for s in rows}) * 3
     return [
         f"- A longer budget: at these rates (two cells sharing the 2 cores) a {frames / 1e6:g}M-frame cell, "
@@ -843,9 +844,11 @@ def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], o
     figure, axes = plt.subplots(1, len(statistics_by_env), figsize=(9 * len(statistics_by_env), 5), squeeze=False)
     colours = plt.get_cmap("tab10")
     for axis, (env, (by_row, limit)) in zip(axes[0], statistics_by_env.items(), strict=True):
+        highest_cost = limit
         for index, (label, row) in enumerate(by_row.items()):
             colour = colours(index % 10)
             values, estimates = row["values"], row["estimates"]
+            highest_cost = max(highest_cost, *values["test_cost"], estimates["test_cost"][2])
             axis.scatter(values["test_cost"], values["test_return"], s=14, color=colour, alpha=0.5)
             (cost, cost_low, cost_high), (ret, ret_low, ret_high) = estimates["test_cost"], estimates["test_return"]
             axis.errorbar(
@@ -860,9 +863,11 @@ def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], o
             )
         axis.axvline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         axis.set_xscale("symlog", linthresh=max(limit, 1.0))
-        axis.set_xlim(left=-1)
+        # A quarter beyond the costliest point or interval end, a uniform gap on the log side: autoscaling on
+        # symlog put the costliest dot on the panel's edge.
+        high = 1.25 * highest_cost
+        axis.set_xlim(-1, high)
         # Round ticks at D and its multiples: the log decades alone leave D's neighbourhood unlabelled.
-        high = axis.get_xlim()[1]
         axis.set_xticks([t for t in (0, limit / 2, limit, 2 * limit, 4 * limit, 10 * limit, 20 * limit) if t <= high])
         axis.xaxis.set_major_formatter(FormatStrFormatter("%g"))
         axis.set(

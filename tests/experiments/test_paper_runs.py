@@ -135,6 +135,22 @@ def test_the_longer_budget_gives_a_span_of_hours_only_when_the_cells_rates_diffe
     assert hours_of([27.0, 12.0]) == "10-23"
 
 
+def test_the_return_cost_panel_holds_its_costliest_point_inside_with_ticks_at_multiples_of_d(tmp_path, monkeypatch):
+    from torchrl_scvar.training import plot
+
+    figures = []
+    monkeypatch.setattr(plot, "save_figure", lambda figure, path: figures.append(figure) or path)
+    row = {
+        "values": {"test_cost": [2.2, 42.3], "test_return": [724.0, 958.0]},
+        "estimates": {"test_cost": (20.0, 2.2, 42.3), "test_return": (840.0, 724.0, 958.0)},
+    }
+    paper_runs.plot_return_against_cost({"AntVelocity": ({"sac_lag": row}, 25.0)}, tmp_path)
+    (axis,) = figures[0].axes
+    low, high = axis.get_xlim()
+    assert low == -1 and high > 1.2 * 42.3
+    assert [t for t in axis.get_xticks() if t >= 25] == [25.0, 50.0]
+
+
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):
     paper_runs.record_wall_time(tmp_path / "cell", False, 30.0)
     paper_runs.record_wall_time(tmp_path / "cell", False, 12.5)
