@@ -848,9 +848,9 @@ def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], o
         for index, (label, row) in enumerate(by_row.items()):
             colour = colours(index % 10)
             values, estimates = row["values"], row["estimates"]
-            highest_cost = max(highest_cost, *values["test_cost"], estimates["test_cost"][2])
-            axis.scatter(values["test_cost"], values["test_return"], s=14, color=colour, alpha=0.5)
             (cost, cost_low, cost_high), (ret, ret_low, ret_high) = estimates["test_cost"], estimates["test_return"]
+            highest_cost = max(highest_cost, *values["test_cost"], cost_high)
+            axis.scatter(values["test_cost"], values["test_return"], s=14, color=colour, alpha=0.5)
             axis.errorbar(
                 cost,
                 ret,

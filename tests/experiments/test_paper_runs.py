@@ -146,9 +146,10 @@ def test_the_return_cost_panel_holds_its_costliest_point_inside_with_ticks_at_mu
     }
     paper_runs.plot_return_against_cost({"AntVelocity": ({"sac_lag": row}, 25.0)}, tmp_path)
     (axis,) = figures[0].axes
-    low, high = axis.get_xlim()
+    (low, high), ticks = axis.get_xlim(), axis.get_xticks()
+    plot.pyplot().close(figures[0])  # the stand-in skipped the real save_figure, which closes it
     assert low == -1 and high > 1.2 * 42.3
-    assert [t for t in axis.get_xticks() if t >= 25] == [25.0, 50.0]
+    assert [t for t in ticks if t >= 25] == [25.0, 50.0]
 
 
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):
