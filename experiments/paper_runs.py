@@ -836,17 +836,17 @@ def verdict(statistics_by_row: dict[str, dict], limit: float) -> list[str]:
 def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], out: Path) -> Path:
     """One panel per env: each seed's final test return against its test cost (small dots), each row's IQM with
     its 95% intervals on both axes, and the cost limit D (dashed)."""
-    from torchrl_scvar.training.plot import pyplot, save_figure
+    from torchrl_scvar.training.plot import label_colours, pyplot, save_figure
 
     plt = pyplot()
     from matplotlib.ticker import FormatStrFormatter
 
     figure, axes = plt.subplots(1, len(statistics_by_env), figsize=(9 * len(statistics_by_env), 5), squeeze=False)
-    colours = plt.get_cmap("tab10")
+    colours = label_colours(label for by_row, _ in statistics_by_env.values() for label in by_row)
     for axis, (env, (by_row, limit)) in zip(axes[0], statistics_by_env.items(), strict=True):
         highest_cost = limit
-        for index, (label, row) in enumerate(by_row.items()):
-            colour = colours(index % 10)
+        for label, row in by_row.items():
+            colour = colours[label]
             values, estimates = row["values"], row["estimates"]
             (cost, cost_low, cost_high), (ret, ret_low, ret_high) = estimates["test_cost"], estimates["test_return"]
             highest_cost = max(highest_cost, *values["test_cost"], cost_high)

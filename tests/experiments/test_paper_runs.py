@@ -135,7 +135,7 @@ def test_the_longer_budget_gives_a_span_of_hours_only_when_the_cells_rates_diffe
     assert hours_of([27.0, 12.0]) == "10-23"
 
 
-def test_the_return_cost_panel_holds_its_costliest_point_inside_with_ticks_at_multiples_of_d(tmp_path, monkeypatch):
+def test_the_return_cost_panel_frames_its_costliest_point_ticks_multiples_of_d_keeps_row_colours(tmp_path, monkeypatch):
     from torchrl_scvar.training import plot
 
     figures = []
@@ -144,12 +144,16 @@ def test_the_return_cost_panel_holds_its_costliest_point_inside_with_ticks_at_mu
         "values": {"test_cost": [2.2, 42.3], "test_return": [724.0, 958.0]},
         "estimates": {"test_cost": (20.0, 2.2, 42.3), "test_return": (840.0, 724.0, 958.0)},
     }
-    paper_runs.plot_return_against_cost({"AntVelocity": ({"sac_lag": row}, 25.0)}, tmp_path)
-    (axis,) = figures[0].axes
-    (low, high), ticks = axis.get_xlim(), axis.get_xticks()
+    # Hopper ran a row that Ant did not: sac_lag keeps its colour in both panels all the same.
+    by_env = {"AntVelocity": ({"sac_lag": row}, 25.0), "HopperVelocity": ({"cal": row, "sac_lag": row}, 25.0)}
+    paper_runs.plot_return_against_cost(by_env, tmp_path)
+    ant, hopper = figures[0].axes[:2]
+    (low, high), ticks = ant.get_xlim(), ant.get_xticks()
+    colours = [{bars.get_label(): bars.lines[0].get_color() for bars in axis.containers} for axis in (ant, hopper)]
     plot.pyplot().close(figures[0])  # the stand-in skipped the real save_figure, which closes it
     assert low == -1 and high > 1.2 * 42.3
     assert [t for t in ticks if t >= 25] == [25.0, 50.0]
+    assert colours[0]["sac_lag (2 seeds)"] == colours[1]["sac_lag (2 seeds)"] != colours[1]["cal (2 seeds)"]
 
 
 def test_a_cells_wall_time_is_complete_only_when_its_log_begins_with_the_fresh_start(tmp_path):

@@ -8,7 +8,18 @@ from tests.training.helpers import toy_config
 from torchrl_scvar.training.plot import main as plot_main
 
 
-def test_plots_are_written_as_images_one_panel_row_per_env(tmp_path):
+def test_plots_are_written_as_images_one_panel_row_per_env_with_a_colour_per_row(tmp_path, monkeypatch):
+    from torchrl_scvar.training import plot
+
+    colours, write = {}, plot.save_figure
+
+    def record_colours(figure, path):
+        for axis in figure.axes:
+            for line in axis.get_lines():
+                colours.setdefault((path.name, line.get_label()), set()).add(line.get_color())
+        return write(figure, path)
+
+    monkeypatch.setattr(plot, "save_figure", record_colours)
     runs = []
     for algorithm, seed in (("gmm_ssac", 0), ("gmm_ssac", 1), ("sac_lag", 0)):
         run_dir = tmp_path / f"{algorithm}-{seed}"
@@ -33,6 +44,10 @@ def test_plots_are_written_as_images_one_panel_row_per_env(tmp_path):
             assert image.format == "PNG" and image.width > 300 and image.height > 200
     with Image.open(tmp_path / "plots" / "curves.png") as one_row_per_env:
         assert one_row_per_env.height > 1.5 * one_row_per_env.width * 3.8 / 11
+    # sac_lag is the third row on RiskToy and the only one on HopperVelocity: one colour in both rows of panels.
+    for figure in ("curves.png", "dual.png"):
+        assert len(colours[figure, "sac_lag (1 seed)"]) == 1
+        assert colours[figure, "sac_lag (1 seed)"] != colours[figure, "gmm_ssac (2 seeds)"]
 
 
 def test_plot_refuses_a_directory_that_is_not_a_run(tmp_path):

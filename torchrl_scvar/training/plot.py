@@ -20,6 +20,7 @@ from torchrl_scvar.training.common import read_log_csv
 from torchrl_scvar.utils import command_line
 
 __all__ = [
+    "label_colours",
     "pairs_along_episode",
     "plot_cost_distributions",
     "plot_curves",
@@ -76,6 +77,13 @@ def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
     return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 
 
+def label_colours(labels) -> dict[str, tuple[float, float, float]]:
+    """One colour of matplotlib's ``tab10`` cycle per distinct label, in sorted order: a row drawn in several
+    panels (one per env, where the envs ran different rows) keeps its colour in each."""
+    cycle = pyplot().get_cmap("tab10").colors
+    return {label: cycle[index % len(cycle)] for index, label in enumerate(sorted(set(labels)))}
+
+
 def _settings(config):
     from torchrl_scvar.training.settings import resolve_settings
 
@@ -124,6 +132,7 @@ def plot_curves(run_dirs, out: Path) -> Path:
     algorithm, the env's cost limit dashed; seeds are pooled by :func:`pool_seeds`."""
     plt = pyplot()
     groups = _runs_by_env(run_dirs)
+    colours = label_colours(label for algorithms in groups.values() for label in algorithms)
     figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
         for label, runs in algorithms.items():
@@ -134,8 +143,9 @@ def plot_curves(run_dirs, out: Path) -> Path:
                     continue
                 frames, values = pool_seeds([series for series, _ in logged])
                 label_with_seeds = _with_seeds(label, [config for _, config in logged])
-                line = axis.plot(frames, values.mean(0), marker="o", markersize=3, label=label_with_seeds)[0]
-                axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
+                colour = colours[label]
+                axis.plot(frames, values.mean(0), marker="o", markersize=3, color=colour, label=label_with_seeds)
+                axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=colour)
         limit = _settings(next(iter(algorithms.values()))[0][1]).cost_limit
         row[1].axhline(limit, linestyle="--", color="black", label=f"cost limit D = {limit:g}")
         row[0].set(title=f"{env}: test episode reward", xlabel="frames", ylabel="episode reward")
@@ -200,6 +210,7 @@ def plot_dual(run_dirs, out: Path) -> Path | None:
     groups = {env: algorithms for env, algorithms in groups.items() if algorithms}
     if not groups:
         return None
+    colours = label_colours(label for algorithms in groups.values() for label in algorithms)
     figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
         for label, runs in algorithms.items():
@@ -208,8 +219,9 @@ def plot_dual(run_dirs, out: Path) -> Path | None:
                 logged = [(series, config) for series, config in logged if len(series[0])]
                 frames, values = pool_seeds([series for series, _ in logged])
                 label_with_seeds = _with_seeds(label, [config for _, config in logged])
-                line = axis.plot(frames, values.mean(0), linewidth=1, label=label_with_seeds)[0]
-                axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=line.get_color())
+                colour = colours[label]
+                axis.plot(frames, values.mean(0), linewidth=1, color=colour, label=label_with_seeds)
+                axis.fill_between(frames, values.min(0), values.max(0), alpha=0.2, color=colour)
         configs = [config for runs in algorithms.values() for _, config in runs]
         thresholds = {_settings(config).constraint_threshold for config in configs}
         # d and D can share a panel (gmm_ssac_measured beside the paper's presets): one line style each.
