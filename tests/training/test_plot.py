@@ -21,7 +21,8 @@ def test_plots_are_written_as_images_one_panel_row_per_env_with_a_colour_per_row
 
     monkeypatch.setattr(plot, "save_figure", record_colours)
     runs = []
-    for algorithm, seed in (("gmm_ssac", 0), ("gmm_ssac", 1), ("sac_lag", 0)):
+    # Plain SAC logs no dual: dual.png leaves its row out, and must not shift the other rows' colours.
+    for algorithm, seed in (("gmm_ssac", 0), ("gmm_ssac", 1), ("sac", 0), ("sac_lag", 0)):
         run_dir = tmp_path / f"{algorithm}-{seed}"
         train(toy_config(run_dir, f"algorithm={algorithm}", f"seed={seed}"))
         runs.append(run_dir)
@@ -44,10 +45,15 @@ def test_plots_are_written_as_images_one_panel_row_per_env_with_a_colour_per_row
             assert image.format == "PNG" and image.width > 300 and image.height > 200
     with Image.open(tmp_path / "plots" / "curves.png") as one_row_per_env:
         assert one_row_per_env.height > 1.5 * one_row_per_env.width * 3.8 / 11
-    # sac_lag is the third row on RiskToy and the only one on HopperVelocity: one colour in both rows of panels.
+    # sac_lag is the fourth row on RiskToy and the only one on HopperVelocity: one colour in both rows of panels.
     for figure in ("curves.png", "dual.png"):
         assert len(colours[figure, "sac_lag (1 seed)"]) == 1
         assert colours[figure, "sac_lag (1 seed)"] != colours[figure, "gmm_ssac (2 seeds)"]
+    assert ("dual.png", "sac (1 seed)") not in colours and ("curves.png", "sac (1 seed)") in colours
+    in_dual = [label for figure, label in colours if figure == "dual.png" and label.endswith(("seed)", "seeds)"))]
+    assert len(in_dual) >= 3
+    for label in in_dual:
+        assert colours["dual.png", label] == colours["curves.png", label], label
 
 
 def test_plot_refuses_a_directory_that_is_not_a_run(tmp_path):

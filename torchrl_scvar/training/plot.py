@@ -203,14 +203,16 @@ def plot_dual(run_dirs, out: Path) -> Path | None:
     from torchrl_scvar.objectives import PPO_ALGORITHMS
 
     plt = pyplot()
+    every_run = _runs_by_env(run_dirs)
+    # Coloured before the rows without a dual are dropped: each row has the colour it has in curves.png.
+    colours = label_colours(label for algorithms in every_run.values() for label in algorithms)
     groups = {
         env: {label: runs for label, runs in algorithms.items() if len(read_scalar(runs[0][0], "loss/kappa")[0])}
-        for env, algorithms in _runs_by_env(run_dirs).items()
+        for env, algorithms in every_run.items()
     }
     groups = {env: algorithms for env, algorithms in groups.items() if algorithms}
     if not groups:
         return None
-    colours = label_colours(label for algorithms in groups.values() for label in algorithms)
     figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
         for label, runs in algorithms.items():
