@@ -842,7 +842,7 @@ def plot_return_against_cost(statistics_by_env: dict[str, tuple[dict, float]], o
     from matplotlib.ticker import FormatStrFormatter
 
     figure, axes = plt.subplots(1, len(statistics_by_env), figsize=(9 * len(statistics_by_env), 5), squeeze=False)
-    colours = label_colours(label for by_row, _ in statistics_by_env.values() for label in by_row)
+    colours = label_colours({env: by_row for env, (by_row, _) in statistics_by_env.items()})
     for axis, (env, (by_row, limit)) in zip(axes[0], statistics_by_env.items(), strict=True):
         highest_cost = limit
         for label, row in by_row.items():

@@ -77,11 +77,13 @@ def _runs_by_env(run_dirs) -> dict[str, dict[str, list]]:
     return {env: dict(sorted(algorithms.items())) for env, algorithms in sorted(groups.items())}
 
 
-def label_colours(labels) -> dict[str, tuple[float, float, float]]:
-    """One colour of matplotlib's ``tab10`` cycle per distinct label, in sorted order: a row drawn in several
-    panels (one per env, where the envs ran different rows) keeps its colour in each."""
+def label_colours(rows_by_env) -> dict[str, tuple[float, float, float]]:
+    """One colour of matplotlib's ``tab10`` cycle per distinct row label of ``rows_by_env`` (``{env: {label:
+    ...}}``), in sorted order: a row drawn in several panels (one per env, where the envs ran different rows) keeps
+    its colour in each."""
+    labels = sorted({label for rows in rows_by_env.values() for label in rows})
     cycle = pyplot().get_cmap("tab10").colors
-    return {label: cycle[index % len(cycle)] for index, label in enumerate(sorted(set(labels)))}
+    return {label: cycle[index % len(cycle)] for index, label in enumerate(labels)}
 
 
 def _settings(config):
@@ -132,7 +134,7 @@ def plot_curves(run_dirs, out: Path) -> Path:
     algorithm, the env's cost limit dashed; seeds are pooled by :func:`pool_seeds`."""
     plt = pyplot()
     groups = _runs_by_env(run_dirs)
-    colours = label_colours(label for algorithms in groups.values() for label in algorithms)
+    colours = label_colours(groups)
     figure, axes = plt.subplots(len(groups), 2, figsize=(11, 3.8 * len(groups)), squeeze=False)
     for row, (env, algorithms) in zip(axes, groups.items(), strict=True):
         for label, runs in algorithms.items():
@@ -205,7 +207,7 @@ def plot_dual(run_dirs, out: Path) -> Path | None:
     plt = pyplot()
     every_run = _runs_by_env(run_dirs)
     # Coloured before the rows without a dual are dropped: each row has the colour it has in curves.png.
-    colours = label_colours(label for algorithms in every_run.values() for label in algorithms)
+    colours = label_colours(every_run)
     groups = {
         env: {label: runs for label, runs in algorithms.items() if len(read_scalar(runs[0][0], "loss/kappa")[0])}
         for env, algorithms in every_run.items()
