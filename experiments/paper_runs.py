@@ -819,7 +819,7 @@ def verdict(statistics_by_row: dict[str, dict], limit: float) -> list[str]:
     if within:
         best = max(within, key=lambda label: statistics_by_row[label]["estimates"]["test_return"][0])
         best_return = _interval(statistics_by_row[best]["estimates"]["test_return"])
-        lines[0] += f" Among them {best} earns most (test return IQM {best_return})."
+        lines[0] += f" Among the rows within D, {best} earns most (test return IQM {best_return})."
         lines += [
             "",
             f"| {best} improves on | P(higher test return) [95% CI] |",

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import experiments.paper_runs as paper_runs
@@ -123,6 +124,36 @@ def test_the_readmes_table_carries_each_envs_swing_reading_so_its_prose_never_co
     assert "| sac_lag | critic | 5 | current | 500.0 [400.0, 600.0] | 10.0 [5.0, 30.0] | - | no |" in lines
     verdict = "Within D by the rule (the upper end of the test-cost interval at most D = 25): no row."
     assert lines[-3:] == [verdict, "", swing]
+
+
+def test_the_verdict_names_the_best_earner_among_the_rows_within_d_only():
+    def row(returns, cost_interval):
+        returns = np.asarray(returns, float)
+        return {
+            "group": [{}] * len(returns),
+            "values": {"test_return": returns},
+            "estimates": {
+                "test_return": (float(returns.mean()), returns.min(), returns.max()),
+                "test_cost": cost_interval,
+            },
+        }
+
+    by_row = {
+        "safe_low": row([100.0, 200.0, 300.0], (5.0, 1.0, 10.0)),
+        "safe_high": row([400.0, 500.0, 600.0], (20.0, 10.0, 25.0)),
+        "over": row([900.0, 950.0, 1000.0], (30.0, 20.0, 40.0)),  # earns most, but its interval crosses D
+        "young": row([2000.0], (0.0, 0.0, 0.0)),  # one seed: undecided, however good
+    }
+    lines = paper_runs.verdict(by_row, 25.0)
+    assert lines[0] == (
+        "Within D by the rule (the upper end of the test-cost interval at most D = 25): safe_low, safe_high."
+        " Not decided (fewer than 3 seeds): young."
+        " Among the rows within D, safe_high earns most (test return IQM 500.0 [400.0, 600.0])."
+    )
+    table = dict(line.strip("| ").split(" | ") for line in lines[4:])
+    assert list(table) == ["safe_low", "over", "young"]
+    # safe_high beats every run of safe_low, loses to every run of over and young, whatever the resample.
+    assert table == {"safe_low": "1.00 [1.00, 1.00]", "over": "0.00 [0.00, 0.00]", "young": "0.00 [0.00, 0.00]"}
 
 
 def test_the_longer_budget_gives_a_span_of_hours_only_when_the_cells_rates_differ():
