@@ -1,7 +1,7 @@
 """What went with the late return drops of ``gmm_ssac_measured`` on AntVelocity: two of its three grid seeds lost
 800-1000 of test return at their last evaluation. Beside ``sac_lag``'s seeds (TorchRL's entropy target), a figure
 of what the runs' full logs hold and the grid's committed results leave out: the reward critic's loss, the policy's
-entropy, the cost critic's risk reading and the largest state-wise multiplier.
+entropy, the cost critic's loss and risk reading, the largest state-wise multiplier and the dead components.
 
     python -m experiments.late_drops [--runs runs/paper]
 
@@ -31,22 +31,27 @@ PANELS = (  # scalar, title, y scale
     ("eval/fall_rate", "test episodes that fell", "linear"),
     ("loss/loss_qvalue", "reward critic's loss", "log"),
     ("loss/entropy", "policy entropy (target: dotted)", "linear"),
+    ("loss/loss_cost_critic", "cost critic's loss", "log"),
     ("loss/risk", "cost critic's risk at the batch's actions", "symlog"),
     ("loss/kappa_max", "largest state-wise multiplier kappa(s)", "log"),
+    ("loss/dead_cvar_max", "largest CVaR of a dead component", "symlog"),
+    ("loss/risk_argmax_dead", "share of states whose SCVaR is a dead component's", "linear"),
 )
+KEPT = (*(name for name, _, _ in PANELS), "loss/kappa", "loss/lambda", "train/episode_reward", "train/episode_cost")
+"""What results/late_drops keeps of each run: the panels' scalars and what docs/losses.md quotes beside them."""
 ENTROPY_TARGETS = {"gmm_ssac_measured": -16.0, "sac_lag": -8.0}
 """-2 and TorchRL's -1 per action dimension, Ant's 8."""
 
 
 def copy_series(runs: Path, results: Path = RESULTS) -> list[Path]:
-    """Copy each cell's panel scalars from ``runs/<cell>`` to ``results/<cell>``; a scalar a run never logged
+    """Copy each cell's :data:`KEPT` scalars from ``runs/<cell>`` to ``results/<cell>``; a scalar a run never logged
     (``sac_lag`` has no state-wise multiplier) is left out. Returns the files written."""
     missing = [cell for cell in CELLS if not (runs / cell / CSV_LOGS).is_dir()]
     if missing:
         raise FileNotFoundError(f"--runs {runs}: no logs of {', '.join(missing)} (under <cell>/{CSV_LOGS})")
     written = []
     for cell in CELLS:
-        for name, _, _ in PANELS:
+        for name in KEPT:
             source = runs / cell / CSV_LOGS / f"{name}.csv"
             if source.is_file():
                 target = results / cell / CSV_LOGS / f"{name}.csv"
@@ -59,7 +64,7 @@ def copy_series(runs: Path, results: Path = RESULTS) -> list[Path]:
 def plot(results: Path, path: Path) -> Path:
     """One panel per scalar of :data:`PANELS`, one line per cell: its row's colour, dashed for the second seed."""
     plt = pyplot()
-    figure, axes = plt.subplots(2, 3, figsize=(15, 7))
+    figure, axes = plt.subplots(3, 3, figsize=(15, 10))
     # The grid's rows, not only the ones drawn here, so each row keeps its colour of docs/results.md's figures.
     colours = label_colours(
         {"AntVelocity": {cell.label or cell.algorithm for cell in GRID.cells if cell.env == "AntVelocity"}}

@@ -7,12 +7,12 @@ from torchrl_scvar.training.plot import read_scalar
 def _fake_runs(root, cells):
     for index, cell in enumerate(cells):
         scalars = root / cell / late_drops.CSV_LOGS
-        for name in ("eval/episode_reward", "loss/risk", "train/fps"):  # train/fps is not a panel's
+        for name in ("eval/episode_reward", "loss/risk", "train/fps"):  # train/fps is not kept
             (scalars / name).parent.mkdir(parents=True, exist_ok=True)
             (scalars / f"{name}.csv").write_text(f"frames,{name}\n1000,{index}.5\n2000,{index + 1}.25\n")
 
 
-def test_the_series_are_copied_losslessly_and_only_the_panels_ones(tmp_path):
+def test_the_series_are_copied_losslessly_and_only_the_kept_ones(tmp_path):
     _fake_runs(tmp_path / "runs", late_drops.CELLS)
     written = late_drops.copy_series(tmp_path / "runs", tmp_path / "results")
     assert len(written) == 2 * len(late_drops.CELLS)
