@@ -35,7 +35,7 @@ PANELS = (  # scalar, title, y scale
     ("loss/risk", "cost critic's risk at the batch's actions", "symlog"),
     ("loss/kappa_max", "largest state-wise multiplier kappa(s)", "log"),
     ("loss/dead_cvar_max", "largest CVaR of a dead component", "symlog"),
-    ("loss/risk_argmax_dead", "share of states whose SCVaR is a dead component's", "linear"),
+    ("loss/risk_argmax_dead", "share of states whose largest CVaR is a dead component's", "linear"),
 )
 KEPT = (*(name for name, _, _ in PANELS), "loss/kappa", "loss/lambda", "train/episode_reward", "train/episode_cost")
 """What results/late_drops keeps of each run: the panels' scalars and what docs/losses.md quotes beside them."""
