@@ -1,5 +1,6 @@
 """The evidence pipeline: cells run, resume, and their committed results alone rebuild the report."""
 
+import functools
 import json
 import shutil
 import signal
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 import experiments.paper_runs as paper_runs
-from experiments import readme
+from experiments import readme, scores
 from tests.training.helpers import toy_command_line, toy_config
 
 
@@ -126,7 +127,11 @@ def test_the_readmes_table_carries_each_envs_swing_reading_so_its_prose_never_co
     assert lines[-3:] == [verdict, "", swing]
 
 
-def test_the_verdict_names_the_best_earner_among_the_rows_within_d_only():
+def test_the_verdict_names_the_best_earner_among_the_rows_within_d_only(monkeypatch):
+    # Every resample of these rows gives the same P, so a short bootstrap pins the same intervals.
+    short = functools.partial(scores.probability_of_improvement, reps=100)
+    monkeypatch.setattr(paper_runs, "probability_of_improvement", short)
+
     def row(returns, cost_interval):
         returns = np.asarray(returns, float)
         return {
